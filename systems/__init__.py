@@ -1,0 +1,20 @@
+"""Controlled nonlinear systems, defined with CasADi and simulated with CVODES.
+
+This package knows nothing of learning: it defines plants, their bounds and
+their measurement noise, and simulates them open and closed loop.
+"""
+
+from .core import ControlSystem
+from .library import SYSTEMS, duffing, fitzhugh_nagumo, paper_systems, rossler, vanderpol
+
+__all__ = ["ControlSystem", "vanderpol", "fitzhugh_nagumo", "duffing", "rossler",
+           "paper_systems", "SYSTEMS", "get_system"]
+
+
+def get_system(name, **kwargs):
+    """Build a paper system by name (``"vanderpol"``, ``"fitzhugh_nagumo"``, ``"duffing"``, ``"rossler"``)."""
+    try:
+        make = SYSTEMS[name]
+    except KeyError:
+        raise ValueError(f"unknown system {name!r}; known systems are {sorted(SYSTEMS)}") from None
+    return make(**kwargs)
