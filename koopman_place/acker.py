@@ -1,0 +1,320 @@
+"""Ackermann's pole-placement formula in torch: batched, differentiable in A and B."""
+
+import math
+import numbers
+
+import numpy as np
+import torch
+
+from ._validation import _poly_from_canonical, as_float_array, check_pole_batch
+
+__all__ = ["acker", "acker_np", "ControllabilityError"]
+
+# Above this condition number an LU solve in float64 has no correct digits
+# left, so the pair is refused even when the caller disables the check.
+_COND_LIMIT = 1.0 / np.finfo(np.float64).eps
+
+
+class ControllabilityError(ValueError):
+    """The pair (A, B) is uncontrollable, or too close to it for Ackermann's formula."""
+
+
+def acker(A, B, poles, *, max_cond=1e8, safe=False):
+    """Single-input state-feedback gain placing the eigenvalues of ``A - B F``.
+
+    Parameters
+    ----------
+    A : torch.Tensor or array_like, shape (..., K, K)
+        State matrices (real).
+    B : torch.Tensor or array_like, shape (..., K, 1)
+        Input matrices (real, one input).
+    poles : array_like or torch.Tensor, shape (K,) or (..., K)
+        Target closed-loop poles, each set closed under complex conjugation.
+        The batch dimensions of `A`, `B` and `poles` broadcast, so one model
+        can be given many targets at once. Poles are data, not parameters:
+        no gradient flows to them.
+    max_cond : float, optional
+        Largest accepted condition number of the controllability matrix
+        (see Notes). Default 1e8. ``inf`` disables the check, but a matrix
+        whose condition number is not below ``1/eps`` (about 4.5e15) is
+        always refused.
+    safe : bool, optional
+        If False (default), raise :class:`ControllabilityError` when any pair
+        in the batch fails the conditioning test. If True, never raise for
+        conditioning and return ``(F, cond)`` instead (see Notes).
+
+    Returns
+    -------
+    F : torch.Tensor, shape (..., 1, K)
+        Gains with ``eig(A - B F) = poles``, for the control law
+        ``u = -F g``. The dtype is that of ``A`` and ``B`` promoted
+        (float32 stays float32; integers and numpy float64 give float64);
+        numpy inputs give a torch tensor (use :func:`acker_np` for numpy).
+    cond : torch.Tensor of float64, shape (...,)
+        Only when ``safe=True``: the condition number of each
+        controllability matrix, ``inf`` where it is singular or where the
+        computation overflowed. It carries no gradient.
+
+    Raises
+    ------
+    TypeError
+        If `A`, `B` or `poles` are not numeric, or `A`, `B` are complex.
+    ValueError
+        If `A` is not square, `B` is not ``(..., K, 1)`` (Ackermann's
+        formula is single-input: for several inputs use
+        ``control.place``), the batch shapes do not broadcast, entries are
+        not finite, or the poles are not ``K`` values closed under
+        conjugation.
+    ControllabilityError
+        If ``safe=False`` and some pair has condition number above
+        `max_cond`, or the computation overflows. A subclass of ValueError.
+
+    Notes
+    -----
+    ``F = e_K^T C^{-1} Delta(A)``, with ``C = [B, AB, ..., A^(K-1) B]`` and
+    ``Delta(A) = A^K + beta_1 A^(K-1) + ... + beta_K I`` evaluated by
+    Horner's rule, the betas from :func:`poly_from_poles`. The row
+    ``z^T = e_K^T C^{-1}`` comes from one LU solve of ``C^T z = e_K``; no
+    inverse is formed. Everything is computed in float64.
+
+    **Conditioning.** ``cond`` is the 2-norm condition number (ratio of
+    extreme singular values) of ``C`` after scaling each column to unit
+    norm. Column scaling leaves the LU pivots, and hence the accuracy of the
+    solve, unchanged, so this is the number that matters; unlike the raw
+    condition number it does not grow merely because ``|A|`` is large or
+    small or ``B`` is rescaled. A rank test is not enough: ``B = [1, 1e-9]^T``
+    with ``A = diag(0.5, 0.9)`` has full rank but ``cond`` about 2.5e9, and
+    its gain for poles ``[0.1, 0.2]`` is ``[-0.3, 1.4e9]``. The default
+    ``max_cond = 1e8`` keeps about 8 of float64's 16 digits in ``F``.
+
+    **Safe mode.** Where ``cond > max_cond``, ``cond`` is not finite, or
+    ``C`` or ``Delta(A)`` overflow, the gain is set to zero (a controller
+    that does nothing) and its gradient is zero; elsewhere ``F`` and its
+    gradient are exactly those of the unsafe path. So ``F`` is finite for
+    any finite ``A``, ``B``, and a learner can skip or damp the entries with
+    large ``cond``. Gradients stay finite unless ``C`` or ``Delta(A)``
+    overflow (for K = 2, entries of ``A`` and ``B`` beyond about 1e150).
+
+    **Accuracy.** Measured on random pairs (entries N(0, 1), ``A`` scaled
+    to spectral radius 0.9, ``cond < 1e3``, distinct poles spread inside the
+    unit disc; 100 pairs per K): ``F`` agrees with ``control.acker`` to
+    1e-13 relative, and the eigenvalues of ``A - B F`` match the poles to
+    3e-11 or better for K <= 6 and 2e-10 or better for K = 7 to 10. With
+    clustered random poles and ``cond`` up to 1e6 the eigenvalue error grows
+    to 1e-8 .. 1e-6: ``A - B F`` is similar to a companion matrix, whose
+    eigenvalues are ill-conditioned when poles cluster, so this is the
+    sensitivity of the spectrum, not an error in ``F``.
+
+    Examples
+    --------
+    >>> A = torch.tensor([[1.0, 0.1], [0.0, 1.0]], dtype=torch.float64)
+    >>> B = torch.tensor([[0.005], [0.1]], dtype=torch.float64)
+    >>> F = acker(A, B, [0.9, 0.8])
+    >>> F
+    tensor([[2.0000, 2.9000]], dtype=torch.float64)
+    >>> torch.linalg.eigvals(A - B @ F).real.sort().values
+    tensor([0.8000, 0.9000], dtype=torch.float64)
+
+    A batch of targets for one model:
+
+    >>> F, cond = acker(A, B, [[0.9, 0.8], [0.5, 0.5]], safe=True)
+    >>> F.shape, cond.shape
+    (torch.Size([2, 1, 2]), torch.Size([2]))
+    """
+    A, B, dtype = _check_pair(A, B)
+    max_cond = _check_max_cond(max_cond)
+    if not isinstance(safe, bool):
+        raise TypeError(f"safe must be a bool, got {type(safe).__name__}")
+    K = A.shape[-1]
+    # Poles are validated (and paired) in numpy; the targets are constants.
+    betas = torch.from_numpy(_poly_from_canonical(check_pole_batch(poles, n=K, name="poles")))
+    try:
+        batch = torch.broadcast_shapes(A.shape[:-2], B.shape[:-2], betas.shape[:-1])
+    except RuntimeError:
+        raise ValueError(f"batch shapes of A {tuple(A.shape[:-2])}, B {tuple(B.shape[:-2])} "
+                         f"and poles {tuple(betas.shape[:-1])} do not broadcast") from None
+
+    A = A.to(torch.float64)
+    B = B.to(torch.float64)
+    eye = torch.eye(K, dtype=torch.float64)
+    ctrb = _ctrb(A, B)
+    delta = A + betas[..., 1, None, None] * eye
+    for k in range(2, K + 1):
+        delta = delta @ A + betas[..., k, None, None] * eye
+
+    cond, finite = _ctrb_cond(ctrb, delta)
+    ok = finite & (cond <= max_cond) & (cond < _COND_LIMIT)
+    e_K = torch.zeros(K, 1, dtype=torch.float64)
+    e_K[-1] = 1.0
+    if safe:
+        ok = ok.broadcast_to(batch)
+        mask = ok[..., None, None]
+        # Swapping the rejected matrices for harmless ones before the solve
+        # keeps NaN and inf out of both the forward and the backward pass.
+        ctrb = torch.where(mask, ctrb, eye)
+        delta = torch.where(mask, delta, torch.zeros((), dtype=torch.float64))
+        z, info = torch.linalg.solve_ex(ctrb.mT, e_K)
+        F = z.mT @ delta
+        # An exact zero pivot despite a finite cond is the one case left.
+        F = torch.where((info == 0)[..., None, None], F, torch.zeros((), dtype=torch.float64))
+        cond = torch.where(finite, cond, torch.inf).broadcast_to(batch).clone()
+        return F.broadcast_to(batch + (1, K)).to(dtype), cond
+
+    if not bool(ok.all()):
+        _raise_uncontrollable(ok, cond, finite, max_cond)
+    z, info = torch.linalg.solve_ex(ctrb.mT, e_K)
+    if bool((info != 0).any()):
+        raise ControllabilityError("the controllability matrix is singular to working precision")
+    F = z.mT @ delta
+    return F.broadcast_to(batch + (1, K)).to(dtype)
+
+
+def acker_np(A, B, poles, *, max_cond=1e8):
+    """Ackermann's formula on numpy arrays, in python-control's argument order.
+
+    Parameters
+    ----------
+    A : array_like, shape (K, K) or (..., K, K)
+    B : array_like, shape (K, 1) or (..., K, 1)
+    poles : array_like, shape (K,) or (..., K)
+    max_cond : float, optional
+        As in :func:`acker`.
+
+    Returns
+    -------
+    F : ndarray of float64, shape (1, K) or (..., 1, K)
+        Gain for ``u = -F x``, 2-D for 2-D inputs.
+
+    Raises
+    ------
+    TypeError, ValueError, ControllabilityError
+        As :func:`acker`.
+
+    See Also
+    --------
+    acker : the torch version, batched and differentiable.
+    control.acker : python-control's version (rank test only).
+
+    Examples
+    --------
+    >>> acker_np([[1, 0.1], [0, 1]], [[0.005], [0.1]], [0.9, 0.8])
+    array([[2. , 2.9]])
+    """
+    A = as_float_array(A, "A")
+    B = as_float_array(B, "B")
+    with torch.no_grad():
+        F = acker(torch.from_numpy(A), torch.from_numpy(B), poles, max_cond=max_cond)
+    return F.numpy().copy()
+
+
+def _check_pair(A, B):
+    A = _as_real_tensor(A, "A")
+    B = _as_real_tensor(B, "B")
+    if A.ndim < 2 or A.shape[-1] != A.shape[-2]:
+        raise ValueError(f"A must be square with shape (..., K, K), got {tuple(A.shape)}")
+    K = A.shape[-1]
+    if K == 0:
+        raise ValueError("A must be at least 1 x 1, got an empty matrix")
+    if B.ndim < 2 or B.shape[-2] != K:
+        raise ValueError(f"B must have shape (..., K, 1) with K = {K} rows like A, "
+                         f"got {tuple(B.shape)}")
+    if B.shape[-1] != 1:
+        raise ValueError(f"B has {B.shape[-1]} columns, but Ackermann's formula is "
+                         f"single-input (B must be (..., K, 1)); for several inputs use "
+                         f"control.place")
+    for name, x in (("A", A), ("B", B)):
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError(f"{name} must be finite, found "
+                             f"{int((~torch.isfinite(x)).sum())} non-finite entries")
+    dtype = torch.promote_types(A.dtype, B.dtype)
+    if not dtype.is_floating_point:
+        dtype = torch.float64
+    return A, B, dtype
+
+
+def _as_real_tensor(x, name):
+    if not isinstance(x, torch.Tensor):
+        a = np.asarray(x)
+        if a.dtype.kind not in "biufc":
+            raise TypeError(f"{name} must be real numeric data, got dtype {a.dtype}")
+        x = torch.from_numpy(a) if a.dtype.kind != "b" else torch.from_numpy(a.astype(np.float64))
+    if x.is_complex():
+        raise TypeError(f"{name} must be real, got dtype {x.dtype}")
+    if x.dtype == torch.bool:
+        x = x.to(torch.float64)
+    return x
+
+
+def _check_max_cond(max_cond):
+    if isinstance(max_cond, bool) or not isinstance(max_cond, numbers.Real):
+        raise TypeError(f"max_cond must be a number, got {type(max_cond).__name__}")
+    if math.isnan(max_cond) or max_cond < 1:
+        raise ValueError(f"max_cond must be >= 1 (a condition number), got {max_cond}")
+    return float(max_cond)
+
+
+def _ctrb(A, B):
+    cols = [B]
+    for _ in range(A.shape[-1] - 1):
+        cols.append(A @ cols[-1])
+    return torch.cat(torch.broadcast_tensors(*cols), dim=-1)
+
+
+def _ctrb_cond(ctrb, delta):
+    """Column-equilibrated 2-norm condition number of C, and where C, Delta are finite."""
+    with torch.no_grad():
+        finite = torch.isfinite(ctrb).all(dim=(-2, -1))
+        fin_delta = torch.isfinite(delta).all(dim=(-2, -1))
+        one = torch.ones((), dtype=ctrb.dtype)
+        c = torch.where(finite[..., None, None], ctrb, torch.zeros((), dtype=ctrb.dtype))
+        # Dividing by the largest entry first keeps the squares from overflowing.
+        big = c.abs().amax(dim=-2, keepdim=True)
+        c = c / torch.where(big > 0, big, one)
+        norms = (c * c).sum(dim=-2, keepdim=True).sqrt()
+        c = c / torch.where(norms > 0, norms, one)
+        if c.shape[-1] == 2:
+            cond = _cond_2x2(c)
+        else:
+            s = torch.linalg.svdvals(c)
+            smax, smin = s[..., 0], s[..., -1]
+            cond = torch.where(smin > 0, smax / torch.where(smin > 0, smin, one),
+                               torch.full_like(smax, torch.inf))
+        finite, fin_delta = torch.broadcast_tensors(finite, fin_delta)
+        cond = cond.broadcast_to(finite.shape)
+    return cond, finite & fin_delta
+
+
+def _cond_2x2(c):
+    """s_max / s_min of 2 x 2 matrices in closed form.
+
+    K = 2 is the trainer's case, and a batched LAPACK SVD of many 2 x 2
+    matrices costs more than the rest of the formula. With
+    ``f = s1^2 + s2^2`` and ``d = s1 s2 = |det|``, ``s1 / s2 = s1^2 / d =
+    (f + sqrt(f^2 - 4 d^2)) / (2 d)``, free of cancellation where it matters
+    (small ``d``).
+    """
+    f = (c * c).sum(dim=(-2, -1))
+    d = (c[..., 0, 0] * c[..., 1, 1] - c[..., 0, 1] * c[..., 1, 0]).abs()
+    root = (f * f - 4 * d * d).clamp_min(0).sqrt()
+    return torch.where(d > 0, (f + root) / (2 * torch.where(d > 0, d, 1.0)),
+                       torch.full_like(f, torch.inf))
+
+
+def _raise_uncontrollable(ok, cond, finite, max_cond):
+    if not bool(finite.all()):
+        raise ControllabilityError("the controllability matrix or Delta(A) overflowed; "
+                                   "rescale A and B")
+    bad = ~ok
+    worst = torch.where(bad, cond, torch.zeros_like(cond))
+    flat = int(torch.argmax(worst.reshape(-1)))
+    index = tuple(int(i) for i in np.unravel_index(flat, tuple(cond.shape))) if cond.ndim else ()
+    where = f" at batch index {index}" if index else ""
+    value = float(cond.reshape(-1)[flat])
+    if value >= _COND_LIMIT:
+        what = ("(A, B) is not controllable: the controllability matrix is singular to "
+                f"working precision (condition number {value:.3g})")
+    else:
+        what = (f"(A, B) is too close to uncontrollable: the controllability matrix has "
+                f"condition number {value:.3g} > max_cond = {max_cond:.3g}")
+    raise ControllabilityError(f"{what}{where} ({int(bad.sum())} of {bad.numel()} pairs "
+                               f"rejected); pass safe=True to get a masked gain and cond")

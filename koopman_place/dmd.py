@@ -1,0 +1,229 @@
+"""Hankel dynamic mode decomposition of closed-loop runs, and the eigenvalue error reward."""
+
+import numpy as np
+import torch
+
+from ._validation import as_positive_int
+
+__all__ = ["hankel_dmd_eigvals", "eigenvalue_error"]
+
+_EPS = np.finfo(np.float64).eps
+
+
+def hankel_dmd_eigvals(Y, delay=5, rank=2):
+    """Eigenvalues of rank-truncated Hankel DMD, for a batch of runs at once.
+
+    Parameters
+    ----------
+    Y : ndarray or torch.Tensor, shape (..., T, D)
+        Measured runs: time along axis -2, features along axis -1. Real and
+        finite. Leading dimensions are batch dimensions.
+    delay : int, optional
+        Number of delays ``tau`` stacked in a Hankel column. Default 5.
+    rank : int, optional
+        SVD truncation rank, the number of eigenvalues returned. Default 2.
+
+    Returns
+    -------
+    eigvals : ndarray or torch.Tensor of complex128, shape (..., rank)
+        A numpy array for numpy (or list) input, a tensor on ``Y``'s device
+        for tensor input. Sorted by descending modulus, then by descending
+        imaginary part (a conjugate pair lists its ``Im > 0`` member first),
+        then by descending real part. The result carries no gradient.
+
+    Raises
+    ------
+    TypeError
+        If `delay` or `rank` is not an int, or `Y` is not real numeric data.
+    ValueError
+        If `Y` has fewer than 2 dimensions or non-finite entries, if
+        ``T <= delay``, if `delay` or `rank` is not positive, or if
+        ``rank > min(D * delay, T - delay)``.
+
+    Notes
+    -----
+    With ``H1``, ``H2`` of shape ``(D tau, T - tau)`` -- column ``i`` of
+    ``H1`` stacks ``y_i, ..., y_{i+tau-1}``, column ``i`` of ``H2`` stacks
+    ``y_{i+1}, ..., y_{i+tau}`` -- and the rank-``r`` SVD ``H1 ~ U S V^T``,
+    the eigenvalues are those of ``Ahat = U^T H2 V S^{-1}``. They agree with
+    PyDMD's ``HankelDMD(svd_rank=rank, d=delay).fit(Y.T).eigs``.
+
+    Computation: ``H1`` and ``H2`` are the first and the last ``D tau``
+    rows of one Hankel matrix ``H`` of shape ``(D (tau + 1), T - tau)``,
+    whose transpose is a strided view of ``Y``. One batched product gives
+    the Gram matrix ``H H^T``, whose blocks are ``H1 H1^T`` and
+    ``H2 H1^T``. The rank-``r`` left singular vectors ``U`` and ``S^2`` of
+    ``H1`` are the leading eigenpairs of ``H1 H1^T`` (one batched ``eigh``),
+    and ``Ahat = U^T (H2 H1^T) U S^-2`` since ``V = H1^T U S^-1``. Only
+    ``(D tau) x (D tau)`` matrices are decomposed, which is what makes this
+    the fast path of training (600 runs per epoch). Forming ``H1 H1^T``
+    squares the condition number, so the singular vectors carry an error of
+    about ``eps (s_1 / s_r)^2`` instead of ``eps (s_1 / s_r)``: on every test
+    case, noisy constant runs included, the eigenvalues still agree with
+    PyDMD's SVD to 1e-12 or better.
+
+    Degenerate data: singular values with ``s_k^2 <= max(D tau, T - tau)
+    eps s_1^2`` (below what the Gram matrix resolves) are treated as zero,
+    and so are all of them when ``s_1 = 0``; the columns of ``Ahat``
+    belonging to them are set to zero, which gives an eigenvalue 0 for each
+    such direction instead of dividing by a rounding error. So all-zero data gives all eigenvalues 0, and a constant nonzero
+    run (rank 1) gives ``[1, 0]`` for ``rank=2``. PyDMD divides by those
+    rounding-level singular values and returns arbitrary values there.
+
+    Examples
+    --------
+    >>> lam = 0.95 * np.exp(0.2j)
+    >>> z = lam ** np.arange(200)
+    >>> Y = np.stack([z.real, z.imag], axis=-1)        # (T, D) = (200, 2)
+    >>> np.round(hankel_dmd_eigvals(Y, delay=5, rank=2), 10)
+    array([0.93106325+0.18873586j, 0.93106325-0.18873586j])
+    >>> hankel_dmd_eigvals(np.zeros((3, 50, 2))).shape
+    (3, 2)
+    """
+    delay = as_positive_int(delay, "delay")
+    rank = as_positive_int(rank, "rank")
+    is_torch = isinstance(Y, torch.Tensor)
+    device = Y.device if is_torch else None
+    Yt = _as_real_float64(Y, "Y")
+    if Yt.ndim < 2:
+        raise ValueError(f"Y must have shape (..., T, D), got shape {tuple(Yt.shape)}")
+    T, D = Yt.shape[-2:]
+    if T <= delay:
+        raise ValueError(f"Y has T = {T} time steps, but Hankel DMD with delay = {delay} "
+                         f"needs T > delay")
+    n_cols = T - delay
+    if rank > min(D * delay, n_cols):
+        raise ValueError(f"rank = {rank} exceeds min(D * delay, T - delay) = "
+                         f"min({D * delay}, {n_cols}), the rank of the Hankel matrix")
+    # Yt is a float64 CPU tensor, so .numpy() is a view; numpy's check is faster.
+    if not np.isfinite(Yt.numpy()).all():
+        raise ValueError(f"Y must be finite, found {int((~torch.isfinite(Yt)).sum())} "
+                         f"non-finite entries")
+    batch = Yt.shape[:-2]
+    if Yt.numel() == 0:
+        out = torch.zeros(batch + (rank,), dtype=torch.complex128)
+        return _like_input(out, is_torch, device)
+
+    rows = D * delay
+    # Row i of Ht is (y_i, ..., y_{i+tau}) flattened time-major: Ht = H^T. For a
+    # contiguous Y this is a view with overlapping strides, not a copy.
+    # DMD eigenvalues are invariant to scaling a run; scaling each run to a
+    # unit maximum keeps its Gram matrix clear of underflow and overflow.
+    scale = Yt.abs().amax(dim=(-2, -1), keepdim=True)
+    Yt = Yt / torch.where(scale > 0, scale, torch.ones((), dtype=torch.float64))
+    Ht = Yt.unfold(-2, delay + 1, 1).transpose(-1, -2).reshape(
+        batch + (n_cols, D * (delay + 1)))
+    # One Gram matrix of the full Hankel matrix holds both H1 H1^T (top-left
+    # block) and H2 H1^T (rows shifted by one sample, D rows).
+    G = Ht.mT @ Ht
+    evals, evecs = torch.linalg.eigh(G[..., :rows, :rows])
+    U = evecs[..., -rank:].flip(-1)
+    s2 = evals[..., -rank:].flip(-1)
+    # s^2 from the Gram matrix is resolved to eps * s_1^2 only, so directions
+    # below that are treated as absent; 1/0 = inf is masked away too.
+    s2_inv = s2.reciprocal().masked_fill_(s2 <= max(rows, n_cols) * _EPS * s2[..., :1], 0.0)
+    # Ahat = U^T H2 V S^-1 with V = H1^T U S^-1, i.e. U^T (H2 H1^T) U S^-2.
+    A_hat = (U.mT @ G[..., D:, :rows] @ U) * s2_inv[..., None, :]
+    return _like_input(_sort_eigvals(torch.linalg.eigvals(A_hat)), is_torch, device)
+
+
+def eigenvalue_error(target, estimated):
+    """Mean distance from each target pole to the nearest estimated eigenvalue.
+
+    This is ``-r``, the negated reward of the paper:
+    ``err = (1/K) sum_k min_k' |lambda_k - lambdahat_k'|``.
+
+    Parameters
+    ----------
+    target : array_like or torch.Tensor, shape (K,) or (..., K)
+        Target poles (complex or real).
+    estimated : array_like or torch.Tensor, shape (..., K')
+        Estimated eigenvalues, e.g. from :func:`hankel_dmd_eigvals`. The
+        leading dimensions of `target` and `estimated` broadcast.
+
+    Returns
+    -------
+    err : ndarray or torch.Tensor of float64, shape (...)
+        A tensor if `estimated` is a tensor, else a numpy array (a 0-d
+        array for unbatched inputs). Always ``>= 0``.
+
+    Raises
+    ------
+    TypeError
+        If an argument is not numeric.
+    ValueError
+        If an argument is empty along its last axis, is 0-d, holds
+        non-finite values, or the leading shapes do not broadcast.
+
+    Notes
+    -----
+    Every target pole is matched independently, so one estimate may serve
+    several targets: the error of ``{1, 1}`` against ``{1, 0}`` is 0.
+
+    Examples
+    --------
+    >>> eigenvalue_error([0.5j, -0.5j], [0.5j, 0.0])
+    array(0.25)
+    """
+    is_torch = isinstance(estimated, torch.Tensor)
+    device = estimated.device if is_torch else None
+    t = _as_complex128(target, "target")
+    e = _as_complex128(estimated, "estimated")
+    try:
+        dist = torch.abs(t[..., :, None] - e[..., None, :])
+    except RuntimeError:
+        raise ValueError(f"leading shapes of target {tuple(t.shape[:-1])} and estimated "
+                         f"{tuple(e.shape[:-1])} do not broadcast") from None
+    err = dist.min(dim=-1).values.mean(dim=-1)
+    return _like_input(err, is_torch, device)
+
+
+def _as_real_float64(x, name):
+    if isinstance(x, torch.Tensor):
+        if x.is_complex():
+            raise TypeError(f"{name} must be real, got dtype {x.dtype}")
+        return x.detach().to(device="cpu", dtype=torch.float64)
+    a = np.asarray(x)
+    if a.dtype.kind == "c":
+        raise TypeError(f"{name} must be real, got complex values")
+    if a.dtype.kind not in "iuf":
+        raise TypeError(f"{name} must be real numeric data, got dtype {a.dtype}")
+    a = a.astype(np.float64, copy=False)
+    # torch refuses to share read-only memory (np.broadcast_to views, say).
+    return torch.from_numpy(a if a.flags.writeable else a.copy())
+
+
+def _as_complex128(x, name):
+    if isinstance(x, torch.Tensor):
+        t = x.detach().to(device="cpu")
+        if t.dtype == torch.bool:
+            raise TypeError(f"{name} must be numeric, got dtype {t.dtype}")
+        t = t.to(torch.complex128)
+    else:
+        a = np.asarray(x)
+        if a.dtype.kind not in "iufc":
+            raise TypeError(f"{name} must be real or complex numbers, got dtype {a.dtype}")
+        t = torch.from_numpy(a.astype(np.complex128))
+    if t.ndim == 0 or t.shape[-1] == 0:
+        raise ValueError(f"{name} must hold at least one value along its last axis, "
+                         f"got shape {tuple(t.shape)}")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} must be finite")
+    return t
+
+
+def _sort_eigvals(lam):
+    # Stable sorts from the least to the most significant key give a
+    # lexicographic order; exact conjugates have bit-identical moduli, so the
+    # imaginary part always decides within a pair.
+    for key in (lambda z: z.real, lambda z: z.imag, torch.abs):
+        idx = torch.sort(-key(lam), dim=-1, stable=True).indices
+        lam = torch.gather(lam, -1, idx)
+    # Adding zero turns -0.0 into +0.0, so equal results also print alike.
+    return lam + 0.0
+
+
+def _like_input(out, is_torch, device):
+    if is_torch:
+        return out.to(device)
+    return out.numpy()
