@@ -1,8 +1,20 @@
-"""koopman_place: data-driven pole placement for nonlinear systems through Koopman invariant subspaces."""
+"""koopman_place: data-driven pole placement for nonlinear systems through Koopman invariant subspaces.
+
+Implements Iwata & Kawahara, *Data-driven End-to-end Learning of Pole
+Placement Control for Nonlinear Dynamics via Koopman Invariant Subspaces*:
+a policy ``u = -F(A, B) psi(y)`` with ``F`` from Ackermann's formula,
+pretrained by Koopman-autoencoder identification and trained end to end by
+policy gradient, so that the eigenvalues Hankel DMD measures on the
+controlled nonlinear plant approach the target poles.
+"""
 
 from .acker import ControllabilityError, acker, acker_np
 from .dmd import eigenvalue_error, hankel_dmd_eigvals
+from .engine import TrainConfig, TrainResult, evaluate_policies, train_policy_gradient
+from .simulator import FastSimulator
 
 __version__ = "0.1.0"
 
-__all__ = ["acker", "acker_np", "ControllabilityError", "hankel_dmd_eigvals", "eigenvalue_error"]
+__all__ = ["acker", "acker_np", "ControllabilityError", "hankel_dmd_eigvals", "eigenvalue_error",
+           "TrainConfig", "TrainResult", "train_policy_gradient", "evaluate_policies",
+           "FastSimulator"]

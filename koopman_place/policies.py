@@ -1,0 +1,227 @@
+"""Batched policies whose mean is a ReLU MLP of the measurement: Koopman pole placement and plain MLPs.
+
+A policy batch holds ``P`` independent policies with parameters stacked on
+a leading axis, so that many seeds and targets train as one problem. Every
+policy exposes its deterministic mean as a list of layers (see
+:mod:`koopman_place.nn`), which the compiled rollout evaluates in C and
+torch evaluates for the log-probabilities, so both use one definition.
+"""
+
+import numpy as np
+import torch
+
+from ._validation import check_pole_batch
+from .acker import acker
+from .nn import flatten_layers, mlp_forward
+
+__all__ = ["PolicyBatch", "KoopmanPolicy", "MLPPolicy"]
+
+
+class PolicyBatch:
+    """Base class of ``P`` stacked policies ``u = mean(y)``.
+
+    Subclasses store their trainable tensors in ``self.params`` (an ordered
+    dict of float64 tensors with leading dimension ``P``) and implement
+    :meth:`layers`.
+    """
+
+    kind = "base"
+
+    def __init__(self, params):
+        self.params = {k: v.detach().clone().to(torch.float64).requires_grad_(True)
+                       for k, v in params.items()}
+        sizes = {v.shape[0] for v in self.params.values()}
+        if len(sizes) != 1:
+            raise ValueError(f"all parameters need the same leading (policy) dimension, got {sizes}")
+
+    @property
+    def n_policies(self):
+        """Number of stacked policies ``P``."""
+        return next(iter(self.params.values())).shape[0]
+
+    def layers(self, index=None):
+        """The mean as MLP layers ``[(W (P, out, in), b (P, out)), ...]``, differentiable.
+
+        Returns
+        -------
+        layers : list of (torch.Tensor, torch.Tensor)
+        ok : torch.Tensor of bool, shape (P,)
+            False where the layers could not be formed reliably (for the
+            Koopman policy: an ill-conditioned controllability matrix).
+        """
+        raise NotImplementedError
+
+    @property
+    def layer_sizes(self):
+        """Widths ``(D, ..., J)`` of the MLP that :meth:`layers` returns."""
+        raise NotImplementedError
+
+    def mean(self, y):
+        """Deterministic control for measurements ``y`` of shape ``(P, M, D)`` -> ``(P, M, J)``."""
+        layers, _ = self.layers()
+        return mlp_forward(layers, y)
+
+    def theta(self):
+        """Flattened mean parameters ``(P, n_theta)`` for the compiled rollout."""
+        with torch.no_grad():
+            layers, _ = self.layers()
+        return flatten_layers(layers)
+
+    def _extra_state(self):
+        return {}
+
+    def state_dict(self):
+        """Plain-numpy description that :func:`policy_from_state` restores exactly."""
+        return {"kind": self.kind,
+                "params": {k: v.detach().numpy().copy() for k, v in self.params.items()},
+                **self._extra_state()}
+
+    def select(self, index):
+        """A new batch of the policies at `index` (int or sequence), with copied parameters."""
+        idx = np.atleast_1d(np.asarray(index, dtype=np.int64))
+        state = self.state_dict()
+        state["params"] = {k: v[idx] for k, v in state["params"].items()}
+        for key in ("poles",):
+            if key in state:
+                state[key] = np.asarray(state[key])[idx]
+        return policy_from_state(state)
+
+    def load_params(self, params):
+        """Copy `params` (dict of tensors or arrays of the same shapes) into this batch."""
+        with torch.no_grad():
+            for k, v in params.items():
+                self.params[k].copy_(torch.as_tensor(np.asarray(v) if not torch.is_tensor(v) else v))
+
+
+class KoopmanPolicy(PolicyBatch):
+    """Koopman pole-placement policy ``u = -acker(A, B, poles) psi(y)``, batched.
+
+    Parameters
+    ----------
+    psi_layers : list of (W, b)
+        The encoder ``psi``: ``(P, 8, D)``, ``(P, 8)``, ``(P, K, 8)``, ``(P, K)``
+        for the paper's D -> 8 -> K network (any depth works).
+    A : torch.Tensor, shape (P, K, K)
+    B : torch.Tensor, shape (P, K, 1)
+    poles : array_like, shape (K,) or (P, K)
+        Target closed-loop eigenvalues of every policy (conjugate-closed).
+    max_cond : float, default 1e8
+        Controllability-matrix condition above which a step is flagged
+        (``ok`` False in :meth:`layers`) so that the trainer skips it.
+    """
+
+    kind = "koopman"
+
+    def __init__(self, psi_layers, A, B, poles, max_cond=1e8):
+        params = {}
+        for i, (W, b) in enumerate(psi_layers):
+            params[f"psi.{i}.weight"] = W
+            params[f"psi.{i}.bias"] = b
+        params["A"] = A
+        params["B"] = B
+        super().__init__(params)
+        P = self.n_policies
+        K = self.params["A"].shape[-1]
+        if self.params["A"].shape != (P, K, K) or self.params["B"].shape != (P, K, 1):
+            raise ValueError(f"A must be (P, K, K) and B (P, K, 1), got {tuple(A.shape)} and "
+                             f"{tuple(B.shape)}")
+        poles = check_pole_batch(np.broadcast_to(np.asarray(poles, dtype=complex), (P, K)), n=K)
+        self.poles = poles
+        self._poles_t = torch.as_tensor(poles)
+        self.max_cond = float(max_cond)
+        self.n_psi_layers = len(psi_layers)
+
+    @property
+    def K(self):
+        """Dimension of the Koopman invariant subspace."""
+        return self.params["A"].shape[-1]
+
+    def psi_layers(self):
+        return [(self.params[f"psi.{i}.weight"], self.params[f"psi.{i}.bias"])
+                for i in range(self.n_psi_layers)]
+
+    def psi(self, y):
+        """Koopman embedding ``g = psi(y)``: ``(P, M, D)`` -> ``(P, M, K)``."""
+        return mlp_forward(self.psi_layers(), y)
+
+    def gain(self):
+        """Ackermann gain ``F (P, 1, K)`` and the condition of the controllability matrix ``(P,)``."""
+        return acker(self.params["A"], self.params["B"], self._poles_t, max_cond=self.max_cond,
+                     safe=True)
+
+    @property
+    def layer_sizes(self):
+        W0 = self.params["psi.0.weight"]
+        sizes = [W0.shape[2]] + [self.params[f"psi.{i}.weight"].shape[1]
+                                 for i in range(self.n_psi_layers - 1)]
+        return tuple(sizes) + (self.params["B"].shape[2],)
+
+    def layers(self):
+        A, B, W, b, poles = (self.params["A"], self.params["B"], *self.psi_layers()[-1],
+                             self._poles_t)
+        single = A.shape[0] == 1
+        if single:
+            # As in nn.mlp_forward: a batch of two takes the same (batched) BLAS
+            # path whatever the batch size, so results do not depend on it.
+            A, B, W, b, poles = (t.expand(2, *t.shape[1:]) for t in (A, B, W, b, poles))
+        F, cond = acker(A, B, poles, max_cond=self.max_cond, safe=True)
+        # u = -F (W h + b): the gain folds into the encoder's output layer.
+        last = (-(F @ W), -(F @ b.unsqueeze(-1)).squeeze(-1))
+        if single:
+            last, cond = (last[0][:1], last[1][:1]), cond[:1]
+        ok = torch.isfinite(cond) & (cond <= self.max_cond)
+        return self.psi_layers()[:-1] + [last], ok
+
+    def _extra_state(self):
+        return {"poles": self.poles.copy(), "max_cond": self.max_cond,
+                "n_psi_layers": self.n_psi_layers}
+
+
+class MLPPolicy(PolicyBatch):
+    """Plain ReLU MLP policy ``u = mlp(y)`` (the RL baseline, and fixed linear feedback), batched.
+
+    Parameters
+    ----------
+    layers : list of (W, b)
+        Stacked layers from :func:`koopman_place.nn.mlp_init`.
+    """
+
+    kind = "mlp"
+
+    def __init__(self, layers):
+        params = {}
+        for i, (W, b) in enumerate(layers):
+            params[f"{i}.weight"] = W
+            params[f"{i}.bias"] = b
+        super().__init__(params)
+        self.n_layers = len(layers)
+
+    def _layers(self):
+        return [(self.params[f"{i}.weight"], self.params[f"{i}.bias"]) for i in range(self.n_layers)]
+
+    @property
+    def layer_sizes(self):
+        layers = self._layers()
+        return (layers[0][0].shape[2],) + tuple(W.shape[1] for W, _ in layers)
+
+    def layers(self):
+        return self._layers(), torch.ones(self.n_policies, dtype=torch.bool)
+
+    def _extra_state(self):
+        return {"n_layers": self.n_layers}
+
+
+def policy_from_state(state):
+    """Rebuild a policy batch from :meth:`PolicyBatch.state_dict`."""
+    params = {k: torch.as_tensor(np.asarray(v), dtype=torch.float64)
+              for k, v in state["params"].items()}
+    kind = state["kind"]
+    if kind == "koopman":
+        n = int(state["n_psi_layers"])
+        psi = [(params[f"psi.{i}.weight"], params[f"psi.{i}.bias"]) for i in range(n)]
+        return KoopmanPolicy(psi, params["A"], params["B"], state["poles"],
+                             max_cond=float(state["max_cond"]))
+    if kind == "mlp":
+        n = int(state["n_layers"])
+        return MLPPolicy([(params[f"{i}.weight"], params[f"{i}.bias"]) for i in range(n)])
+    raise ValueError(f"unknown policy kind {kind!r} in saved state")

@@ -1,0 +1,344 @@
+"""Compiled fixed-step simulation of a ControlSystem, with an MLP policy in the loop.
+
+This is the fast path of the training engine. The plant's RK4
+discretisation (with the system's input and state clipping) and the
+policy's forward pass are generated as C code by CasADi; a small driver
+advances all runs over all time steps in one call. CVODES
+(:meth:`systems.ControlSystem.simulate`) stays the reference, and the tests
+check that both agree to 1e-6 over 200 steps.
+"""
+
+import ctypes
+import weakref
+
+import casadi as ca
+import numpy as np
+
+from . import _compiled
+from .nn import mlp_casadi, n_layer_params
+
+__all__ = ["FastSimulator", "fast_simulator"]
+
+_DRIVER = r"""
+#include <stdlib.h>
+#include <string.h>
+
+typedef int (*kp_fun)(const casadi_real**, casadi_real**, casadi_int*, casadi_real*, int);
+typedef int (*kp_work_fun)(casadi_int*, casadi_int*, casadi_int*, casadi_int*);
+
+typedef struct { const casadi_real** arg; casadi_real** res; casadi_int* iw; casadi_real* w; } kp_mem;
+
+static int kp_alloc(kp_mem* m, kp_work_fun* works, int n_works) {
+  casadi_int a = 0, r = 0, i = 0, w = 0;
+  for (int k = 0; k < n_works; ++k) {
+    casadi_int sa, sr, si, sw;
+    works[k](&sa, &sr, &si, &sw);
+    if (sa > a) a = sa; if (sr > r) r = sr; if (si > i) i = si; if (sw > w) w = sw;
+  }
+  m->arg = (const casadi_real**) calloc(a + 1, sizeof(casadi_real*));
+  m->res = (casadi_real**) calloc(r + 1, sizeof(casadi_real*));
+  m->iw = (casadi_int*) calloc(i + 1, sizeof(casadi_int));
+  m->w = (casadi_real*) calloc(w + 1, sizeof(casadi_real));
+  return !(m->arg && m->res && m->iw && m->w);
+}
+
+static void kp_free(kp_mem* m) { free((void*) m->arg); free(m->res); free(m->iw); free(m->w); }
+
+static const casadi_real kp_zeros[KP_MAXDIM] = {0};
+
+/* x (N, n), u (N, J) -> xn (N, n): one sample time of N runs. */
+int kp_step(casadi_int N, const casadi_real* x, const casadi_real* u, casadi_real* xn) {
+  kp_mem m; kp_work_fun works[1] = {ol_step_work};
+  if (kp_alloc(&m, works, 1)) return -1;
+  int flag = 0;
+  for (casadi_int r = 0; r < N && !flag; ++r) {
+    m.arg[0] = x + r * KP_NX; m.arg[1] = u + r * KP_NU; m.res[0] = xn + r * KP_NX;
+    flag = ol_step(m.arg, m.res, m.iw, m.w, 0);
+  }
+  kp_free(&m);
+  return flag;
+}
+
+/* x0 (N, n), U (N, T-1, J) -> X (N, T, n) */
+int kp_open_loop(casadi_int N, casadi_int T, const casadi_real* x0, const casadi_real* U,
+                 casadi_real* X) {
+  kp_mem m; kp_work_fun works[1] = {ol_step_work};
+  if (kp_alloc(&m, works, 1)) return -1;
+  int flag = 0;
+  for (casadi_int r = 0; r < N && !flag; ++r) {
+    casadi_real* Xr = X + r * T * KP_NX;
+    memcpy(Xr, x0 + r * KP_NX, KP_NX * sizeof(casadi_real));
+    for (casadi_int t = 0; t + 1 < T && !flag; ++t) {
+      m.arg[0] = Xr + t * KP_NX; m.arg[1] = U + (r * (T - 1) + t) * KP_NU;
+      m.res[0] = Xr + (t + 1) * KP_NX;
+      flag = ol_step(m.arg, m.res, m.iw, m.w, 0);
+    }
+  }
+  kp_free(&m);
+  return flag;
+}
+
+/* x (M, n), ey (M, D) or NULL -> y (M, D) = h(x) + ey */
+int kp_measure(casadi_int M, const casadi_real* x, const casadi_real* ey, casadi_real* y) {
+  kp_mem m; kp_work_fun works[1] = {meas_work};
+  if (kp_alloc(&m, works, 1)) return -1;
+  int flag = 0;
+  for (casadi_int r = 0; r < M && !flag; ++r) {
+    m.arg[0] = x + r * KP_NX; m.arg[1] = ey ? ey + r * KP_NY : kp_zeros; m.res[0] = y + r * KP_NY;
+    flag = meas(m.arg, m.res, m.iw, m.w, 0);
+  }
+  kp_free(&m);
+  return flag;
+}
+"""
+
+_DRIVER_CLOSED = r"""
+/* Closed loop: y_t = h(x_t) + ey_t, u_t = mlp(theta_p, y_t) + eu_t, x_{t+1} = rk4(x_t, clip(u_t)).
+   x0 (N, n); ey (N, T, D) or NULL; eu (N, T-1, J) or NULL; theta (P, n_theta); pidx (N,) in [0, P).
+   Outputs X (N, T, n), Y (N, T, D), U (N, T-1, J): U is u_t before clipping. */
+int kp_closed_loop(casadi_int N, casadi_int T, const casadi_real* x0, const casadi_real* ey,
+                   const casadi_real* eu, const casadi_real* theta, const casadi_int* pidx,
+                   casadi_real* X, casadi_real* Y, casadi_real* U) {
+  kp_mem m; kp_work_fun works[2] = {cl_step_work, meas_work};
+  if (kp_alloc(&m, works, 2)) return -1;
+  int flag = 0;
+  for (casadi_int r = 0; r < N && !flag; ++r) {
+    const casadi_real* th = theta + pidx[r] * KP_NTHETA;
+    casadi_real* Xr = X + r * T * KP_NX;
+    memcpy(Xr, x0 + r * KP_NX, KP_NX * sizeof(casadi_real));
+    for (casadi_int t = 0; t + 1 < T && !flag; ++t) {
+      m.arg[0] = Xr + t * KP_NX;
+      m.arg[1] = ey ? ey + (r * T + t) * KP_NY : kp_zeros;
+      m.arg[2] = eu ? eu + (r * (T - 1) + t) * KP_NU : kp_zeros;
+      m.arg[3] = th;
+      m.res[0] = Xr + (t + 1) * KP_NX;
+      m.res[1] = Y + (r * T + t) * KP_NY;
+      m.res[2] = U + (r * (T - 1) + t) * KP_NU;
+      flag = cl_step(m.arg, m.res, m.iw, m.w, 0);
+    }
+    m.arg[0] = Xr + (T - 1) * KP_NX;
+    m.arg[1] = ey ? ey + (r * T + T - 1) * KP_NY : kp_zeros;
+    m.res[0] = Y + (r * T + T - 1) * KP_NY;
+    if (!flag) flag = meas(m.arg, m.res, m.iw, m.w, 0);
+  }
+  kp_free(&m);
+  return flag;
+}
+"""
+
+
+class FastSimulator:
+    """Compiled RK4 simulator of a plant, optionally closing the loop with an MLP policy.
+
+    Parameters
+    ----------
+    plant : systems.ControlSystem
+    layer_sizes : sequence of int, optional
+        Widths ``(D, hidden..., J)`` of the ReLU policy evaluated inside the
+        loop (see :mod:`koopman_place.nn`). Without it only open-loop
+        simulation is available.
+    substeps : int, optional
+        RK4 steps per sample time; ``plant.rk4_substeps`` by default.
+
+    Notes
+    -----
+    Arrays are ``(N, T, D)``. The compiled library is cached on disk (see
+    :func:`koopman_place._compiled.cache_dir`); without a C compiler the same
+    functions run on CasADi's virtual machine (``backend == "casadi-vm"``).
+
+    Examples
+    --------
+    >>> import numpy as np, systems
+    >>> sim = FastSimulator(systems.vanderpol())
+    >>> X = sim.open_loop(np.array([[1.0, 0.0]]), np.zeros((1, 9, 1)))
+    >>> X.shape
+    (1, 10, 2)
+    """
+
+    def __init__(self, plant, layer_sizes=None, substeps=None):
+        self.plant = plant
+        self.substeps = plant.rk4_substeps if substeps is None else int(substeps)
+        n, D, J = plant.n_states, plant.n_outputs, plant.n_inputs
+        self.layer_sizes = None
+        if layer_sizes is not None:
+            layer_sizes = tuple(int(s) for s in layer_sizes)
+            if layer_sizes[0] != D or layer_sizes[-1] != J:
+                raise ValueError(f"layer_sizes must start with D={D} and end with J={J}, "
+                                 f"got {layer_sizes}")
+            self.layer_sizes = layer_sizes
+        self.n_theta = n_layer_params(self.layer_sizes) if self.layer_sizes else 0
+
+        x = ca.SX.sym("x", n)
+        u = ca.SX.sym("u", J)
+        ey = ca.SX.sym("ey", D)
+        y = plant.output_function()(x) + ey
+        functions = [ca.Function("ol_step", [x, u], [plant.rk4_expression(x, u, self.substeps)]),
+                     ca.Function("meas", [x, ey], [y])]
+        if self.layer_sizes:
+            eu = ca.SX.sym("eu", J)
+            theta = ca.SX.sym("theta", self.n_theta)
+            u_cl = mlp_casadi(theta, self.layer_sizes, y) + eu
+            x_next = plant.rk4_expression(x, u_cl, self.substeps)
+            functions.append(ca.Function("cl_step", [x, ey, eu, theta], [x_next, y, u_cl]))
+        self._functions = {f.name(): f for f in functions}
+        defines = (f"#define KP_NX {n}\n#define KP_NY {D}\n#define KP_NU {J}\n"
+                   f"#define KP_NTHETA {max(self.n_theta, 1)}\n#define KP_MAXDIM {max(n, D, J)}\n")
+        driver = defines + _DRIVER + (_DRIVER_CLOSED if self.layer_sizes else "")
+        self._lib = _compiled.build_library(functions, driver)
+        self.backend = "compiled" if self._lib is not None else "casadi-vm"
+        self._maps = {}
+
+    def __repr__(self):
+        return (f"FastSimulator(plant={self.plant.name!r}, layer_sizes={self.layer_sizes}, "
+                f"substeps={self.substeps}, backend={self.backend!r})")
+
+    # --------------------------------------------------------------- helpers
+    def _mapped(self, name, n):
+        key = (name, n)
+        if key not in self._maps:
+            self._maps[key] = self._functions[name].map(n)
+        return self._maps[key]
+
+    def _check(self, flag, what):
+        if flag != 0:
+            raise RuntimeError(f"compiled {what} failed with status {flag}")
+
+    # ------------------------------------------------------------ open loop
+    def step(self, x, u):
+        """One sample time of N runs: ``x (N, n)``, ``u (N, J)`` -> ``(N, n)`` (u clipped, x clipped)."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        N = x.shape[0]
+        if self._lib is None:
+            return np.asarray(self._mapped("ol_step", N)(x.T, u.T)).T.reshape(N, -1).copy()
+        xn = np.empty_like(x)
+        p = self.plant
+        self._check(self._lib.kp_step(
+            _ll(N), _compiled.as_c(x, (N, p.n_states), "x"),
+            _compiled.as_c(u, (N, p.n_inputs), "u"), _compiled.as_c(xn, x.shape, "xn")), "step")
+        return xn
+
+    def open_loop(self, x0, U):
+        """Simulate under zero-order-hold controls: ``x0 (N, n)``, ``U (N, T-1, J)`` -> ``X (N, T, n)``."""
+        p = self.plant
+        x0 = np.ascontiguousarray(x0, dtype=np.float64)
+        U = np.ascontiguousarray(U, dtype=np.float64)
+        N, T = x0.shape[0], U.shape[1] + 1
+        X = np.empty((N, T, p.n_states))
+        if self._lib is None:
+            X[:, 0] = x0
+            for t in range(T - 1):
+                X[:, t + 1] = self.step(X[:, t], U[:, t])
+            return X
+        self._check(self._lib.kp_open_loop(
+            _ll(N), _ll(T), _compiled.as_c(x0, (N, p.n_states), "x0"),
+            _compiled.as_c(U, (N, T - 1, p.n_inputs), "U"), _compiled.as_c(X, X.shape, "X")),
+            "open loop")
+        return X
+
+    def measure(self, X, E=None):
+        """``h(X) + E`` for states ``(..., n)`` and noise ``(..., D)``."""
+        p = self.plant
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        lead = X.shape[:-1]
+        M = int(np.prod(lead))
+        x = X.reshape(M, p.n_states)
+        e = None if E is None else np.ascontiguousarray(E, dtype=np.float64).reshape(M, p.n_outputs)
+        if self._lib is None:
+            f = self._mapped("meas", M)
+            y = np.asarray(f(x.T, np.zeros((p.n_outputs, M)) if e is None else e.T)).T
+            return y.reshape(*lead, p.n_outputs).copy()
+        y = np.empty((M, p.n_outputs))
+        self._check(self._lib.kp_measure(
+            _ll(M), _compiled.as_c(x, x.shape, "X"),
+            None if e is None else _compiled.as_c(e, e.shape, "E"),
+            _compiled.as_c(y, y.shape, "Y")), "measurement")
+        return y.reshape(*lead, p.n_outputs)
+
+    # ---------------------------------------------------------- closed loop
+    def closed_loop(self, x0, theta, T, policy_index=None, ey=None, eu=None):
+        """Closed-loop runs of MLP policies, all runs and steps in one compiled call.
+
+        Parameters
+        ----------
+        x0 : numpy.ndarray, shape (N, n)
+        theta : numpy.ndarray, shape (P, n_theta)
+            Flattened policy parameters (:func:`koopman_place.nn.flatten_layers`).
+        T : int
+            Number of samples per run.
+        policy_index : numpy.ndarray of int64, shape (N,), optional
+            Which policy drives each run; all runs use policy 0 by default.
+        ey : numpy.ndarray, shape (N, T, D), optional
+            Measurement noise (zero if omitted).
+        eu : numpy.ndarray, shape (N, T-1, J), optional
+            Additive exploration noise on the policy output (zero if omitted).
+
+        Returns
+        -------
+        Y : numpy.ndarray, shape (N, T, D)
+        U : numpy.ndarray, shape (N, T-1, J)
+            The policy's (noisy) outputs before clipping; the plant applied
+            ``plant.clip_input(U)``.
+        X : numpy.ndarray, shape (N, T, n)
+        """
+        if not self.layer_sizes:
+            raise RuntimeError("this FastSimulator was built without a policy (layer_sizes)")
+        p = self.plant
+        n, D, J = p.n_states, p.n_outputs, p.n_inputs
+        x0 = np.ascontiguousarray(x0, dtype=np.float64)
+        theta = np.ascontiguousarray(theta, dtype=np.float64)
+        N = x0.shape[0]
+        if theta.ndim != 2 or theta.shape[1] != self.n_theta:
+            raise ValueError(f"theta must have shape (P, {self.n_theta}), got {theta.shape}")
+        if policy_index is None:
+            policy_index = np.zeros(N, dtype=np.int64)
+        policy_index = np.ascontiguousarray(policy_index, dtype=np.int64)
+        if policy_index.shape != (N,) or (N and (policy_index.min() < 0 or policy_index.max() >= theta.shape[0])):
+            raise ValueError(f"policy_index must have shape ({N},) with values in [0, {theta.shape[0]})")
+        ey = None if ey is None else np.ascontiguousarray(ey, dtype=np.float64)
+        eu = None if eu is None else np.ascontiguousarray(eu, dtype=np.float64)
+        X = np.empty((N, T, n))
+        Y = np.empty((N, T, D))
+        U = np.empty((N, T - 1, J))
+        if self._lib is None:
+            return self._closed_loop_vm(x0, theta, T, policy_index, ey, eu, X, Y, U)
+        c = _compiled.as_c
+        self._check(self._lib.kp_closed_loop(
+            _ll(N), _ll(T), c(x0, (N, n), "x0"),
+            None if ey is None else c(ey, (N, T, D), "ey"),
+            None if eu is None else c(eu, (N, T - 1, J), "eu"),
+            c(theta, theta.shape, "theta"), c(policy_index, (N,), "policy_index", np.int64),
+            c(X, X.shape, "X"), c(Y, Y.shape, "Y"), c(U, U.shape, "U")), "closed loop")
+        return Y, U, X
+
+    def _closed_loop_vm(self, x0, theta, T, pidx, ey, eu, X, Y, U):
+        N = x0.shape[0]
+        f = self._mapped("cl_step", N)
+        th = theta[pidx].T
+        X[:, 0] = x0
+        zy = np.zeros((N, self.plant.n_outputs))
+        zu = np.zeros((N, self.plant.n_inputs))
+        for t in range(T - 1):
+            xn, y, u = f(X[:, t].T, (zy if ey is None else ey[:, t]).T,
+                         (zu if eu is None else eu[:, t]).T, th)
+            X[:, t + 1] = np.asarray(xn).T
+            Y[:, t] = np.asarray(y).T
+            U[:, t] = np.asarray(u).T
+        Y[:, T - 1] = self.measure(X[:, T - 1], None if ey is None else ey[:, T - 1])
+        return Y, U, X
+
+
+def _ll(v):
+    return ctypes.c_longlong(int(v))
+
+
+_CACHE = weakref.WeakKeyDictionary()
+
+
+def fast_simulator(plant, layer_sizes=None, substeps=None):
+    """A cached :class:`FastSimulator` for `plant` (one per layer layout and substep count)."""
+    per_plant = _CACHE.setdefault(plant, {})
+    key = (None if layer_sizes is None else tuple(int(s) for s in layer_sizes), substeps)
+    if key not in per_plant:
+        per_plant[key] = FastSimulator(plant, layer_sizes, substeps)
+    return per_plant[key]
