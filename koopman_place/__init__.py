@@ -9,12 +9,17 @@ controlled nonlinear plant approach the target poles.
 """
 
 from .acker import ControllabilityError, acker, acker_np
+from .design import (METHODS, DesignOptions, PolePlacementController, design_many,
+                     design_pole_placement, identify_sn, load_controller)
 from .dmd import eigenvalue_error, hankel_dmd_eigvals
 from .engine import TrainConfig, TrainResult, evaluate_policies, train_policy_gradient
+from .identification import AutoencoderConfig, fit_koopman_autoencoder, fit_linear_model
 from .simulator import FastSimulator
 
 __version__ = "0.1.0"
 
 __all__ = ["acker", "acker_np", "ControllabilityError", "hankel_dmd_eigvals", "eigenvalue_error",
-           "TrainConfig", "TrainResult", "train_policy_gradient", "evaluate_policies",
-           "FastSimulator"]
+           "design_pole_placement", "design_many", "PolePlacementController", "DesignOptions",
+           "load_controller", "METHODS", "identify_sn", "TrainConfig", "TrainResult",
+           "train_policy_gradient", "evaluate_policies", "fit_linear_model",
+           "fit_koopman_autoencoder", "AutoencoderConfig", "FastSimulator"]

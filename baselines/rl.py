@@ -1,0 +1,38 @@
+"""RL: model-free REINFORCE with a plain ReLU MLP policy D -> 8 -> 2 -> J."""
+
+import time
+
+from koopman_place.design import PolePlacementController
+from koopman_place.engine import train_policy_gradient
+from koopman_place.nn import mlp_init
+from koopman_place.policies import MLPPolicy
+
+__all__ = ["design_rl"]
+
+
+def design_rl(plant, jobs, options):
+    """RL controllers for each ``(poles, seed)`` job, trained as one batch.
+
+    Same engine, reward, exploration and early stopping as the proposed
+    method; the policy is the paper's four-layered network
+    ``D -> rl_hidden... -> J`` (default hidden widths (8, 2)), initialised
+    from the job's seed.
+    """
+    t0 = time.perf_counter()
+    sizes = (plant.n_outputs,) + tuple(options.rl_hidden) + (plant.n_inputs,)
+    seeds = [s for _, s in jobs]
+    policy = MLPPolicy(mlp_init(sizes, seeds))
+    targets = [p for p, _ in jobs]
+    results = train_policy_gradient(plant, policy, targets, seeds, options.train_config(),
+                                    callback=options.callback)
+    wall = time.perf_counter() - t0
+    out = []
+    for j, ((target, seed), res) in enumerate(zip(jobs, results)):
+        out.append(PolePlacementController(
+            plant, "rl", target, policy.select(j), history=res.history,
+            info={"seed": seed, "wall_time": wall / len(jobs), "batch_wall_time": wall,
+                  "stop_epoch": res.stop_epoch, "stop_reason": res.stop_reason,
+                  "best_epoch": res.best_epoch, "n_skipped": res.n_skipped,
+                  "best_validation_error": res.best_validation_error},
+            options=options))
+    return out

@@ -1,0 +1,42 @@
+"""SL: least-squares linear model ``y[t+1] = A y[t] + B u[t]``, then Ackermann on it, fixed."""
+
+import time
+
+import numpy as np
+import torch
+
+from koopman_place.acker import acker_np
+from koopman_place.design import PolePlacementController, _sl_design_poles, identification_data
+from koopman_place.identification import fit_linear_model
+from koopman_place.policies import MLPPolicy
+
+__all__ = ["design_sl"]
+
+
+def design_sl(plant, jobs, options):
+    """SL controllers ``u = -F y`` for each ``(poles, seed)`` job.
+
+    The model is fitted on ``plant.random_control_data(n_sequences, T, seed)``.
+    On a D-dimensional measurement with K < D target poles, the placed set is
+    the targets plus D - K extra poles (``options.extra_poles``; by default
+    real poles at 0.5 max|lambda|, SPEC.md decision 6). The evaluation still
+    compares the K Hankel DMD eigenvalues with the K targets.
+    """
+    t0 = time.perf_counter()
+    D = plant.n_outputs
+    designs = [_sl_design_poles(target, D, options.extra_poles) for target, _ in jobs]
+    fits = {}
+    for seed in sorted({s for _, s in jobs}):
+        Y, U = identification_data(plant, [seed], options.n_sequences, options.T)
+        fits[seed] = fit_linear_model(Y[0], U[0])
+    out = []
+    for (target, seed), design in zip(jobs, designs):
+        A, B = fits[seed]
+        F = acker_np(A, B, design, max_cond=options.max_cond)
+        policy = MLPPolicy([(torch.from_numpy(-F)[None], torch.zeros(1, F.shape[0], dtype=torch.float64))])
+        out.append(PolePlacementController(
+            plant, "sl", target, policy,
+            model={"A": A, "B": B, "F": F, "design_poles": design},
+            info={"seed": seed, "wall_time": (time.perf_counter() - t0) / len(jobs)},
+            options=options))
+    return out

@@ -1,0 +1,316 @@
+"""System identification from random-control data: linear least squares and the Koopman autoencoder.
+
+:func:`fit_linear_model` fits ``y[t+1] = A y[t] + B u[t]`` (the SL method).
+:func:`fit_koopman_autoencoder` fits an encoder ``psi``, a decoder and a
+latent linear model ``g[t+1] = A g[t] + B u[t]`` by reconstruction and
+multi-step prediction errors (the SN method, after Takeishi et al. 2017);
+the proposed method is pretrained with it, so it lives in the core.
+"""
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from ._validation import as_float_array
+from .nn import generator_for, mlp_forward, mlp_init
+from .optim import BatchedAdam
+
+__all__ = ["fit_linear_model", "AutoencoderConfig", "AutoencoderFit", "fit_koopman_autoencoder"]
+
+
+def _check_data(Y, U):
+    Y = as_float_array(Y, "Y")
+    U = as_float_array(U, "U")
+    if Y.ndim == 2:
+        Y = Y[None]
+    if U.ndim == 2:
+        U = U[None]
+    if Y.ndim != 3 or U.ndim != 3:
+        raise ValueError(f"Y must be (N, T, D) and U (N, T-1, J), got {Y.shape} and {U.shape}")
+    if U.shape[:2] != (Y.shape[0], Y.shape[1] - 1):
+        raise ValueError(f"U must have shape (N, T-1, J) = ({Y.shape[0]}, {Y.shape[1] - 1}, J) "
+                         f"to match Y {Y.shape}, got {U.shape}")
+    return Y, U
+
+
+def fit_linear_model(Y, U):
+    """Least-squares fit of ``y[t+1] = A y[t] + B u[t]`` over all runs and steps.
+
+    Parameters
+    ----------
+    Y : array_like, shape (N, T, D)
+    U : array_like, shape (N, T-1, J)
+
+    Returns
+    -------
+    A : numpy.ndarray, shape (D, D)
+    B : numpy.ndarray, shape (D, J)
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> A0, B0 = np.array([[0.9, 0.1], [0.0, 0.8]]), np.array([[0.0], [1.0]])
+    >>> U = rng.standard_normal((5, 49, 1)); Y = np.zeros((5, 50, 2))
+    >>> for t in range(49): Y[:, t + 1] = Y[:, t] @ A0.T + U[:, t] @ B0.T
+    >>> A, B = fit_linear_model(Y, U)
+    >>> np.allclose(A, A0) and np.allclose(B, B0)
+    True
+    """
+    Y, U = _check_data(Y, U)
+    D, J = Y.shape[2], U.shape[2]
+    Z = np.concatenate([Y[:, :-1], U], axis=2).reshape(-1, D + J)
+    target = Y[:, 1:].reshape(-1, D)
+    if np.linalg.matrix_rank(Z) < D + J:
+        raise ValueError("the data do not excite every direction of (y, u): the least-squares "
+                         "problem is rank deficient")
+    theta, *_ = np.linalg.lstsq(Z, target, rcond=None)
+    return theta[:D].T.copy(), theta[D:].T.copy()
+
+
+@dataclasses.dataclass
+class AutoencoderConfig:
+    """Settings of the Koopman autoencoder (SN) fit.
+
+    Attributes
+    ----------
+    K : int
+        Latent dimension (paper: 2).
+    hidden : int
+        Hidden width of encoder and decoder (paper: 8, one hidden layer, ReLU).
+    horizon : int
+        Prediction steps L of the loss (paper: 4).
+    weights : tuple of float
+        Weights of (reconstruction, latent prediction, measurement prediction)
+        errors. Our choice: (1, 1, 1); the paper does not give them.
+    lr : float
+        Adam learning rate (1e-3, as in the rest of the paper).
+    batch_size : int
+        Windows per Adam step (our choice: 128).
+    max_epochs : int
+        Passes over the training windows at most (our choice: 200).
+    patience : int
+        Stop after this many epochs without improvement of the held-out
+        loss (our choice: 20); the best parameters are kept.
+    validation_fraction : float
+        Share of the sequences held out for early stopping (our choice: 0.2).
+    """
+
+    K: int = 2
+    hidden: int = 8
+    horizon: int = 4
+    weights: tuple = (1.0, 1.0, 1.0)
+    lr: float = 1e-3
+    batch_size: int = 128
+    max_epochs: int = 200
+    patience: int = 20
+    validation_fraction: float = 0.2
+
+
+@dataclasses.dataclass
+class AutoencoderFit:
+    """A fitted Koopman autoencoder, batched over ``P`` independent fits.
+
+    The measurement normalisation used during the fit is folded into the
+    first encoder layer and the last decoder layer, so ``psi`` acts on raw
+    measurements and the decoder returns raw measurements.
+
+    Attributes
+    ----------
+    psi_layers, decoder_layers : list of (torch.Tensor, torch.Tensor)
+        Stacked layers ``(P, out, in)``, ``(P, out)``, detached.
+    A : torch.Tensor, shape (P, K, K)
+    B : torch.Tensor, shape (P, K, J)
+    best_epoch : numpy.ndarray, shape (P,)
+    validation_loss : numpy.ndarray, shape (P,)
+    history : dict of numpy.ndarray
+        ``train_loss`` and ``validation_loss``, shape (P, epochs).
+    """
+
+    psi_layers: list
+    decoder_layers: list
+    A: torch.Tensor
+    B: torch.Tensor
+    best_epoch: np.ndarray
+    validation_loss: np.ndarray
+    history: dict
+
+    def select(self, index):
+        """The fits at `index` (sequence of int) as a new AutoencoderFit."""
+        idx = torch.as_tensor(np.atleast_1d(index), dtype=torch.long)
+        take = lambda layers: [(W[idx].clone(), b[idx].clone()) for W, b in layers]  # noqa: E731
+        return AutoencoderFit(take(self.psi_layers), take(self.decoder_layers),
+                              self.A[idx].clone(), self.B[idx].clone(),
+                              self.best_epoch[idx.numpy()], self.validation_loss[idx.numpy()],
+                              {k: v[idx.numpy()] for k, v in self.history.items()})
+
+
+def _windows(Y, U, L):
+    """Windows of L+1 measurements and L controls: ``(P, M, L+1, D)``, ``(P, M, L, J)``."""
+    P, N, T, D = Y.shape
+    y = Y.unfold(2, L + 1, 1)                # (P, N, T-L, D, L+1)
+    u = U.unfold(2, L, 1)[:, :, :T - L]       # (P, N, T-L, J, L)
+    y = y.permute(0, 1, 2, 4, 3).reshape(P, N * (T - L), L + 1, D)
+    u = u.permute(0, 1, 2, 4, 3).reshape(P, N * (T - L), L, U.shape[-1])
+    return y, u
+
+
+def _losses(psi, dec, A, B, y, u, weights):
+    """Per-model loss ``(P,)`` on windows ``y (P, M, L+1, D)``, ``u (P, M, L, J)``."""
+    P, M, L1, D = y.shape
+    g = mlp_forward(psi, y.reshape(P, M * L1, D)).reshape(P, M, L1, -1)
+    recon = mlp_forward(dec, g.reshape(P, M * L1, -1)).reshape(P, M, L1, D)
+    loss_rec = ((recon - y) ** 2).mean((1, 2, 3))
+    gh = g[:, :, 0]
+    preds = []
+    for step in range(1, L1):
+        gh = gh @ A.transpose(1, 2) + u[:, :, step - 1] @ B.transpose(1, 2)
+        preds.append(gh)
+    gh = torch.stack(preds, dim=2)                          # (P, M, L, K)
+    loss_lat = ((gh - g[:, :, 1:]) ** 2).mean((1, 2, 3))
+    yh = mlp_forward(dec, gh.reshape(P, M * (L1 - 1), -1)).reshape(P, M, L1 - 1, D)
+    loss_pred = ((yh - y[:, :, 1:]) ** 2).mean((1, 2, 3))
+    w = weights
+    return w[0] * loss_rec + w[1] * loss_lat + w[2] * loss_pred
+
+
+def fit_koopman_autoencoder(Y, U, seeds, config=None):
+    """Fit ``P`` Koopman autoencoders side by side (the SN identification).
+
+    Parameters
+    ----------
+    Y : array_like, shape (P, N, T, D) or (N, T, D)
+        Measurements under random control, one data set per fit (a single
+        data set is shared by all fits).
+    U : array_like, shape (P, N, T-1, J) or (N, T-1, J)
+    seeds : sequence of int
+        One per fit: initialisation and train/validation split.
+    config : AutoencoderConfig, optional
+
+    Returns
+    -------
+    AutoencoderFit
+
+    Notes
+    -----
+    The loss of one window ``y_t .. y_{t+L}`` is, with ``g = psi(y)``,
+    ``w0 |dec(g_t) - y_t|^2`` (reconstruction, averaged over all samples of
+    the window), ``w1 |ghat_{t+l} - g_{t+l}|^2`` (latent prediction) and
+    ``w2 |dec(ghat_{t+l}) - y_{t+l}|^2`` (measurement prediction), where
+    ``ghat_{t+l} = A ghat_{t+l-1} + B u_{t+l-1}``, ``ghat_t = g_t``, for
+    ``l = 1..L``. Measurements are standardised per channel during the fit.
+    Training is minibatch Adam, with early stopping on the held-out sequences.
+
+    Examples
+    --------
+    >>> import systems
+    >>> Y, U = systems.vanderpol().random_control_data(20, 50, seed=0)
+    >>> fit = fit_koopman_autoencoder(Y, U, seeds=[0], config=AutoencoderConfig(max_epochs=50))
+    >>> fit.A.shape, fit.B.shape
+    (torch.Size([1, 2, 2]), torch.Size([1, 2, 1]))
+    """
+    config = AutoencoderConfig() if config is None else config
+    seeds = [int(s) for s in np.atleast_1d(seeds)]
+    P = len(seeds)
+    Y = as_float_array(Y, "Y")
+    U = as_float_array(U, "U")
+    if Y.ndim == 3:
+        Y = np.repeat(Y[None], P, axis=0)
+        U = np.repeat(U[None], P, axis=0)
+    if Y.ndim != 4 or U.ndim != 4 or Y.shape[0] != P or U.shape[:3] != (P, Y.shape[1], Y.shape[2] - 1):
+        raise ValueError(f"Y must be (P, N, T, D) and U (P, N, T-1, J) with P = len(seeds) = {P}, "
+                         f"got {Y.shape} and {U.shape}")
+    _, N, T, D = Y.shape
+    J = U.shape[-1]
+    K, L = config.K, config.horizon
+    if T <= L:
+        raise ValueError(f"sequences of T={T} samples are too short for horizon L={L}")
+    n_val = max(1, int(round(config.validation_fraction * N)))
+    if N - n_val < 1:
+        raise ValueError(f"need at least 2 sequences for a train/validation split, got {N}")
+
+    # Standardise per channel with the statistics of each fit's own data.
+    mu = Y.mean(axis=(1, 2))                          # (P, D)
+    sd = Y.std(axis=(1, 2)) + 1e-12
+    Yn = torch.from_numpy(np.ascontiguousarray((Y - mu[:, None, None]) / sd[:, None, None]))
+    Ut = torch.from_numpy(np.ascontiguousarray(U))
+
+    perms = np.stack([np.random.default_rng([s, 7]).permutation(N) for s in seeds])
+    tr_idx = torch.from_numpy(perms[:, n_val:])
+    va_idx = torch.from_numpy(perms[:, :n_val])
+    ar = torch.arange(P)[:, None]
+    y_tr, u_tr = _windows(Yn[ar, tr_idx], Ut[ar, tr_idx], L)
+    y_va, u_va = _windows(Yn[ar, va_idx], Ut[ar, va_idx], L)
+
+    psi = mlp_init((D, config.hidden, K), seeds)
+    dec = mlp_init((K, config.hidden, D), [s + 1_000_003 for s in seeds])
+    gens = [generator_for(s + 2_000_003) for s in seeds]
+    A = torch.stack([torch.eye(K, dtype=torch.float64) * 0.9 + 0.01 * torch.randn(K, K, generator=g, dtype=torch.float64)
+                     for g in gens]).requires_grad_(True)
+    Bm = torch.stack([0.1 * torch.randn(K, J, generator=g, dtype=torch.float64)
+                      for g in gens]).requires_grad_(True)
+    params = [t for layer in psi + dec for t in layer] + [A, Bm]
+
+    opt = BatchedAdam(params, lr=config.lr)
+    best = [p.detach().clone() for p in params]
+    best_val = np.full(P, np.inf)
+    best_epoch = np.zeros(P, dtype=np.int64)
+    active = np.ones(P, dtype=bool)
+    hist_tr = np.full((P, config.max_epochs), np.nan)
+    hist_va = np.full((P, config.max_epochs), np.nan)
+    weights = tuple(float(w) for w in config.weights)
+
+    n_windows = y_tr.shape[1]
+    batch = min(config.batch_size, n_windows)
+    n_steps = max(1, n_windows // batch)
+    shuffles = [np.random.default_rng([s, 13]) for s in seeds]
+    for epoch in range(config.max_epochs):
+        # Each fit shuffles its own windows, so a fit does not depend on its batch-mates.
+        order = torch.from_numpy(np.stack([g.permutation(n_windows) for g in shuffles]))
+        train_loss = torch.zeros(P, dtype=torch.float64)
+        for step in range(n_steps):
+            sel = order[:, step * batch:(step + 1) * batch]
+            opt.zero_grad()
+            loss = _losses(psi, dec, A, Bm, y_tr[ar, sel], u_tr[ar, sel], weights)
+            loss.sum().backward()
+            finite = torch.isfinite(loss)
+            for p in params:
+                finite &= torch.isfinite(p.grad.reshape(P, -1)).all(1)
+            opt.step(finite & torch.from_numpy(active))
+            train_loss += loss.detach()
+        with torch.no_grad():
+            val = _losses(psi, dec, A, Bm, y_va, u_va, weights).numpy()
+        hist_tr[:, epoch] = train_loss.numpy() / n_steps
+        hist_va[:, epoch] = val
+        improved = active & (val < best_val)
+        if improved.any():
+            best_val[improved] = val[improved]
+            best_epoch[improved] = epoch + 1
+            m = torch.from_numpy(improved)
+            with torch.no_grad():
+                for b, p in zip(best, params):
+                    b.copy_(torch.where(m.view((-1,) + (1,) * (p.dim() - 1)), p, b))
+        active &= (epoch + 1 - best_epoch) < config.patience
+        if not active.any():
+            break
+
+    n_epochs = epoch + 1
+    with torch.no_grad():
+        it = iter(best)
+        psi_b = [(next(it), next(it)) for _ in psi]
+        dec_b = [(next(it), next(it)) for _ in dec]
+        A_b, B_b = next(it), next(it)
+        # Fold the standardisation into the first encoder and last decoder layer.
+        mu_t = torch.from_numpy(mu)
+        sd_t = torch.from_numpy(sd)
+        W0, b0 = psi_b[0]
+        psi_b[0] = (W0 / sd_t[:, None, :], b0 - (W0 @ (mu_t / sd_t).unsqueeze(-1)).squeeze(-1))
+        Wl, bl = dec_b[-1]
+        dec_b[-1] = (Wl * sd_t[:, :, None], bl * sd_t + mu_t)
+    return AutoencoderFit(psi_layers=[(W.clone(), b.clone()) for W, b in psi_b],
+                          decoder_layers=[(W.clone(), b.clone()) for W, b in dec_b],
+                          A=A_b.clone(), B=B_b.clone(), best_epoch=best_epoch,
+                          validation_loss=best_val,
+                          history={"train_loss": hist_tr[:, :n_epochs],
+                                   "validation_loss": hist_va[:, :n_epochs]})
