@@ -14,7 +14,10 @@ from .design import (METHODS, DesignOptions, PolePlacementController, design_man
 from .dmd import eigenvalue_error, hankel_dmd_eigvals
 from .engine import TrainConfig, TrainResult, evaluate_policies, train_policy_gradient
 from .identification import AutoencoderConfig, fit_koopman_autoencoder, fit_linear_model
+from .plots import (PoleMapData, RootLocusData, pole_map, pole_map_plot, pzmap, response_plot,
+                    rlocus, root_locus, root_locus_map, root_locus_plot)
 from .simulator import FastSimulator
+from .specs import PoleSpec, poles_from_spec, spec_from_poles
 
 __version__ = "0.1.0"
 
@@ -22,4 +25,7 @@ __all__ = ["acker", "acker_np", "ControllabilityError", "hankel_dmd_eigvals", "e
            "design_pole_placement", "design_many", "PolePlacementController", "DesignOptions",
            "load_controller", "METHODS", "identify_sn", "TrainConfig", "TrainResult",
            "train_policy_gradient", "evaluate_policies", "fit_linear_model",
-           "fit_koopman_autoencoder", "AutoencoderConfig", "FastSimulator"]
+           "fit_koopman_autoencoder", "AutoencoderConfig", "FastSimulator",
+           "poles_from_spec", "spec_from_poles", "PoleSpec", "pole_map", "pole_map_plot", "pzmap",
+           "root_locus_map", "root_locus_plot", "root_locus", "rlocus", "response_plot",
+           "PoleMapData", "RootLocusData"]

@@ -352,18 +352,49 @@ class PolePlacementController:
                 f"poles=[{lam}]{extra})")
 
     # --------------------------------------------------- state-space views
-    def to_statespace(self):
+    def to_statespace(self, output="latent", at=None):
         """The identified linear model as a discrete-time ``control.StateSpace``.
 
-        ``(A, B, C, 0, dt)`` with ``C = I``: the outputs are the latent state
-        ``g`` (koopman, sn) or the measurement ``y`` (sl, whose model is in
-        measurement coordinates).
+        Parameters
+        ----------
+        output : {"latent", "measurement"}, default "latent"
+            ``"latent"``: ``(A, B, I, 0, dt)``, the outputs are the latent
+            state ``g`` (koopman, sn) or the measurement ``y`` (sl, whose
+            model is in measurement coordinates). ``"measurement"`` (koopman,
+            sn): ``C`` is the Jacobian of the SN decoder at ``g0 = psi(y0)``,
+            its linearisation around the operating point ``y0``.
+        at : array_like of shape (D,), optional
+            The operating point ``y0`` for ``output="measurement"``; default
+            the noise-free measurement at the centre of the plant's
+            initial-state box.
+
+        Examples
+        --------
+        >>> import numpy as np, systems
+        >>> ctrl = design_pole_placement(systems.vanderpol(), [0.9, 0.8], method="sl",
+        ...                              n_sequences=5)
+        >>> np.allclose(np.sort(ctrl.to_statespace().poles()), np.sort(np.linalg.eigvals(ctrl.A)))
+        True
         """
         import control
         m = self._require_model("to_statespace()")
-        n = m["A"].shape[0]
-        return control.ss(m["A"], m["B"], np.eye(n), np.zeros((n, m["B"].shape[1])),
-                          self.plant.dt)
+        n, J = m["A"].shape[0], m["B"].shape[1]
+        if output not in ("latent", "measurement"):
+            raise ValueError(f"output must be 'latent' or 'measurement', got {output!r}")
+        if output == "latent" or self._decoder is None:
+            C = np.eye(n)
+        else:
+            if at is None:
+                lo, hi = self.plant.initial_state
+                at = np.asarray(self.plant.output_function()(0.5 * (lo + hi))).ravel()
+            at = np.asarray(at, dtype=np.float64).reshape(-1)
+            if at.shape != (self.plant.n_outputs,) or not np.isfinite(at).all():
+                raise ValueError(f"at must be a finite measurement of shape "
+                                 f"({self.plant.n_outputs},), got {np.shape(at)}")
+            with torch.no_grad():
+                g0 = self.policy.psi(torch.from_numpy(at).reshape(1, 1, -1)).numpy().ravel()
+            C = _relu_mlp_jacobian(self._decoder, g0)
+        return control.ss(m["A"], m["B"], C, np.zeros((C.shape[0], J)), self.plant.dt)
 
     def closed_loop(self):
         """The designed latent closed loop ``(A - B F, B, I, 0, dt)`` as ``control.StateSpace``."""
@@ -375,6 +406,16 @@ class PolePlacementController:
 
 
 # ---------------------------------------------------------------- helpers
+
+def _relu_mlp_jacobian(layers, g):
+    """Jacobian d out / d g of a ReLU MLP ``[(W, b), ...]`` (ReLU between layers) at `g`."""
+    h, jac = np.asarray(g, dtype=float), np.eye(len(g))
+    for i, (W, b) in enumerate(layers):
+        pre, jac = W @ h + b, W @ jac
+        if i < len(layers) - 1:
+            jac, h = (pre > 0)[:, None] * jac, np.maximum(pre, 0.0)
+    return jac
+
 
 def _jsonable(obj):
     if isinstance(obj, dict):
@@ -454,23 +495,13 @@ def identify_sn(plant, seeds, K, options=None):
     return fit_koopman_autoencoder(Y, U, seeds, options.autoencoder_config(K))
 
 
-def _sn_controllers(plant, jobs, fit_of_seed, options, method):
-    """Fixed Ackermann controllers on SN fits (method "sn"), or their policies as koopman inits."""
-    psi = [[], []]
-    A, B, poles = [], [], []
-    for target, seed in jobs:
-        fit = fit_of_seed[seed]
-        A.append(fit.A[0])
-        B.append(fit.B[0])
-        poles.append(target)
-        for i, (W, b) in enumerate(fit.psi_layers):
-            if i >= len(psi):
-                psi.append([])
-            psi[i].append((W[0], b[0]))
-    psi_layers = [(torch.stack([w for w, _ in layer]), torch.stack([b for _, b in layer]))
-                  for layer in psi if layer]
-    return KoopmanPolicy(psi_layers, torch.stack(A), torch.stack(B), np.stack(poles),
-                         max_cond=options.max_cond)
+def _policy_from_fits(jobs, fit_of_seed, options):
+    """A KoopmanPolicy with one member per job, from the SN fit of the job's seed."""
+    fits = [fit_of_seed[seed] for _, seed in jobs]
+    psi = [(torch.cat([f.psi_layers[i][0] for f in fits]), torch.cat([f.psi_layers[i][1] for f in fits]))
+           for i in range(len(fits[0].psi_layers))]
+    return KoopmanPolicy(psi, torch.cat([f.A for f in fits]), torch.cat([f.B for f in fits]),
+                         np.stack([target for target, _ in jobs]), max_cond=options.max_cond)
 
 
 def _model_of(policy, j):
@@ -532,7 +563,7 @@ def design_many(system, jobs, method="koopman", *, sn_fits=None, **options):
             raise ValueError(f"the SN fit given for seed {s} has K = {sn_fits[s].A.shape[-1]}, "
                              f"but {K} poles were asked for")
     t_sn = time.perf_counter() - t0
-    policy = _sn_controllers(system, jobs, sn_fits, opts, method)
+    policy = _policy_from_fits(jobs, sn_fits, opts)
     if method == "sn":
         from baselines.sn import wrap_sn
         return wrap_sn(system, jobs, policy, sn_fits, opts, t_sn)

@@ -221,3 +221,28 @@ def test_fit_linear_model_checks_its_data():
         fit_linear_model(np.zeros((2, 10, 2)), np.zeros((2, 10, 1)))
     with pytest.raises(ValueError, match="rank deficient"):
         fit_linear_model(np.zeros((2, 10, 2)), np.zeros((2, 9, 1)))
+
+
+def test_to_statespace_measurement_output_is_the_decoder_linearisation():
+    plant = systems.vanderpol()
+    (ctrl,) = design_many(plant, [(POLES, 0)], "sn", **TINY)
+    y0 = np.array([0.3, -0.2])
+    ss = ctrl.to_statespace(output="measurement", at=y0)
+    assert ss.C.shape == (2, 2) and ss.dt == plant.dt
+    np.testing.assert_allclose(ss.poles(), ctrl.to_statespace().poles())
+    # Finite differences of the decoder around g0 = psi(y0).
+    with torch.no_grad():
+        g0 = ctrl.policy.psi(torch.from_numpy(y0).reshape(1, 1, 2)).numpy().ravel()
+
+    def decode(g):
+        h = g
+        for i, (W, b) in enumerate(ctrl._decoder):
+            h = W @ h + b
+            if i < len(ctrl._decoder) - 1:
+                h = np.maximum(h, 0)
+        return h
+    eps = 1e-7
+    fd = np.stack([(decode(g0 + eps * e) - decode(g0 - eps * e)) / (2 * eps) for e in np.eye(2)], 1)
+    np.testing.assert_allclose(ss.C, fd, atol=1e-6)
+    with pytest.raises(ValueError, match="output must be"):
+        ctrl.to_statespace(output="decoder")
