@@ -14,6 +14,7 @@ are kept and a policy stops after ``patience`` epochs without improvement.
 import dataclasses
 import math
 import time
+import warnings
 
 import numpy as np
 import torch
@@ -132,7 +133,8 @@ class TrainResult:
     stop_epoch : int
         Number of epochs trained.
     stop_reason : str
-        ``"patience"``, ``"max_epochs"`` or ``"callback"``.
+        ``"patience"``, ``"max_epochs"``, ``"callback"`` or ``"interrupted"``
+        (Ctrl-C: training stops and the best parameters so far are returned).
     n_skipped : int
         Steps skipped because the loss or a gradient was not finite or the
         Ackermann solve was ill-conditioned.
@@ -319,14 +321,17 @@ def train_policy_gradient(plant, policy, targets, seeds, config=None, callback=N
     stop_epoch = np.zeros(P, dtype=np.int64)
     stop_reason = np.array(["max_epochs"] * P, dtype=object)
     n_skipped = np.zeros(P, dtype=np.int64)
-    hist_reward = [[] for _ in range(P)]
-    hist_epoch = [[] for _ in range(P)]
-    hist_time = [[] for _ in range(P)]
-    val_epochs = [[] for _ in range(P)]
-    val_errors = [[] for _ in range(P)]
+    # Histories as (P, epochs) arrays: NaN where a policy had stopped.
+    hist_reward = np.full((P, config.max_epochs), np.nan)
+    hist_time = np.full(config.max_epochs, np.nan)
+    n_checks = config.max_epochs // config.eval_every + 2
+    val_error = np.full((P, n_checks), np.nan)
+    val_epoch = np.zeros(n_checks, dtype=np.int64)
+    n_val_done = 0
     t_start = time.perf_counter()
 
     def validate(epoch):
+        nonlocal n_val_done
         idx = np.flatnonzero(active)
         with torch.no_grad():
             layers, _ = policy.layers()
@@ -337,16 +342,17 @@ def train_policy_gradient(plant, policy, targets, seeds, config=None, callback=N
         err = _errors(Y, targets[pidx], delay).reshape(len(idx), n_val).mean(1)
         improved = np.zeros(P, dtype=bool)
         improved[idx] = err < best_err[idx] - config.min_delta
-        for j, p in enumerate(idx):
-            val_epochs[p].append(epoch)
-            val_errors[p].append(err[j])
+        val_epoch[n_val_done] = epoch
+        val_error[idx, n_val_done] = err
+        n_val_done += 1
         if improved.any():
             best_err[improved] = err[improved[idx]]
             best_epoch[improved] = epoch
             mask = torch.from_numpy(improved)
             with torch.no_grad():
-                for b, p in zip(best, params):
-                    b.copy_(torch.where(mask.view((-1,) + (1,) * (p.dim() - 1)), p, b))
+                # One list assignment, so an interrupt never leaves a half-updated best.
+                best[:] = [torch.where(mask.view((-1,) + (1,) * (p.dim() - 1)), p, b)
+                           for b, p in zip(best, params)]
         stale = active & (epoch - best_epoch >= config.patience) & (epoch > 0)
         return stale
 
@@ -357,60 +363,63 @@ def train_policy_gradient(plant, policy, targets, seeds, config=None, callback=N
         bar = tqdm(total=config.max_epochs, desc=f"training {P} policies", unit="epoch")
 
     epoch = 0
-    while epoch < config.max_epochs and active.any():
-        epoch += 1
-        idx = np.flatnonzero(active)
-        Pa = len(idx)
-        layers, ok = policy.layers()
-        with torch.no_grad():
-            theta = flatten_layers(layers)
-        x0, ey, eu = _draw(plant, [train_rngs[p] for p in idx], B, T, sigma)
-        pidx = np.repeat(idx, B)
-        Y, U, _ = sim.closed_loop(x0, theta, T, pidx, ey, eu)
-        err = _errors(Y, targets[pidx], delay).reshape(Pa, B)
-        rewards = torch.from_numpy(-err)
+    try:
+        while epoch < config.max_epochs and active.any():
+            epoch += 1
+            idx = np.flatnonzero(active)
+            Pa = len(idx)
+            layers, ok = policy.layers()
+            with torch.no_grad():
+                theta = flatten_layers(layers)
+            x0, ey, eu = _draw(plant, [train_rngs[p] for p in idx], B, T, sigma)
+            pidx = np.repeat(idx, B)
+            Y, U, _ = sim.closed_loop(x0, theta, T, pidx, ey, eu)
+            err = _errors(Y, targets[pidx], delay).reshape(Pa, B)
+            rewards = torch.from_numpy(-err)
 
-        sel = torch.from_numpy(idx)
-        layers_a = [(W[sel], b[sel]) for W, b in layers]
-        loss = policy_gradient_loss(layers_a, torch.from_numpy(Y).view(Pa, B, T, -1),
-                                    torch.from_numpy(U).view(Pa, B, T - 1, -1), rewards,
-                                    sigma_t, config.gamma)
-        opt.zero_grad()
-        loss.sum().backward()
-        finite = torch.isfinite(loss)
-        for p in params:
-            g = p.grad
-            if g is not None:
-                finite = finite & torch.isfinite(g[sel].reshape(Pa, -1)).all(1)
-        step_ok = finite & ok[sel]
-        mask = torch.zeros(P, dtype=torch.bool)
-        mask[sel] = step_ok
-        opt.step(mask)
-        n_skipped[idx] += (~step_ok).numpy()
+            sel = torch.from_numpy(idx)
+            layers_a = [(W[sel], b[sel]) for W, b in layers]
+            loss = policy_gradient_loss(layers_a, torch.from_numpy(Y).view(Pa, B, T, -1),
+                                        torch.from_numpy(U).view(Pa, B, T - 1, -1), rewards,
+                                        sigma_t, config.gamma)
+            opt.zero_grad()
+            loss.sum().backward()
+            finite = torch.isfinite(loss)
+            for p in params:
+                g = p.grad
+                if g is not None:
+                    finite = finite & torch.isfinite(g[sel].reshape(Pa, -1)).all(1)
+            step_ok = finite & ok[sel]
+            mask = torch.zeros(P, dtype=torch.bool)
+            mask[sel] = step_ok
+            opt.step(mask)
+            n_skipped[idx] += (~step_ok).numpy()
 
-        now = time.perf_counter() - t_start
-        mean_r = rewards.mean(1).numpy()
-        for j, p in enumerate(idx):
-            hist_epoch[p].append(epoch)
-            hist_reward[p].append(mean_r[j])
-            hist_time[p].append(now)
+            hist_time[epoch - 1] = time.perf_counter() - t_start
+            mean_r = rewards.mean(1).numpy()
+            hist_reward[idx, epoch - 1] = mean_r
 
-        if epoch % config.eval_every == 0 or epoch == config.max_epochs:
-            stale = validate(epoch)
-            stop_reason[stale] = "patience"
-            stop_epoch[stale] = epoch
-            active &= ~stale
-        stop_epoch[active] = epoch
+            if epoch % config.eval_every == 0 or epoch == config.max_epochs:
+                stale = validate(epoch)
+                stop_reason[stale] = "patience"
+                stop_epoch[stale] = epoch
+                active &= ~stale
+            stop_epoch[active] = epoch
 
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(active=int(active.sum()), best_val=float(np.min(best_err)))
-        if callback is not None:
-            info = {"epoch": epoch, "active": active.copy(), "mean_reward": mean_r,
-                    "best_validation_error": best_err.copy(), "n_skipped": n_skipped.copy()}
-            if callback(info):
-                stop_reason[active] = "callback"
-                break
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(active=int(active.sum()), best_val=float(np.min(best_err)))
+            if callback is not None:
+                info = {"epoch": epoch, "active": active.copy(), "mean_reward": mean_r,
+                        "best_validation_error": best_err.copy(), "n_skipped": n_skipped.copy()}
+                if callback(info):
+                    stop_reason[active] = "callback"
+                    break
+    except KeyboardInterrupt:
+        # Long jobs lose nothing: keep the best parameters found so far.
+        warnings.warn(f"training interrupted at epoch {epoch}; returning the best parameters so far",
+                      RuntimeWarning, stacklevel=2)
+        stop_reason[active] = "interrupted"
     if bar is not None:
         bar.close()
 
@@ -420,14 +429,15 @@ def train_policy_gradient(plant, policy, targets, seeds, config=None, callback=N
     names = list(policy.params)
     results = []
     for p in range(P):
+        n, checks = int(stop_epoch[p]), ~np.isnan(val_error[p, :n_val_done])
         results.append(TrainResult(
             params={k: policy.params[k][p].detach().numpy().copy() for k in names},
             best_validation_error=float(best_err[p]), best_epoch=int(best_epoch[p]),
             stop_epoch=int(stop_epoch[p]), stop_reason=str(stop_reason[p]),
             n_skipped=int(n_skipped[p]),
-            history={"epoch": np.asarray(hist_epoch[p], dtype=np.int64),
-                     "mean_reward": np.asarray(hist_reward[p]),
-                     "wall_time": np.asarray(hist_time[p]),
-                     "validation_epoch": np.asarray(val_epochs[p], dtype=np.int64),
-                     "validation_error": np.asarray(val_errors[p])}))
+            history={"epoch": np.arange(1, n + 1, dtype=np.int64),
+                     "mean_reward": hist_reward[p, :n].copy(),
+                     "wall_time": hist_time[:n].copy(),
+                     "validation_epoch": val_epoch[:n_val_done][checks].copy(),
+                     "validation_error": val_error[p, :n_val_done][checks].copy()}))
     return results

@@ -160,17 +160,19 @@ def _losses(psi, dec, A, B, y, u, weights):
     """Per-model loss ``(P,)`` on windows ``y (P, M, L+1, D)``, ``u (P, M, L, J)``."""
     P, M, L1, D = y.shape
     g = mlp_forward(psi, y.reshape(P, M * L1, D)).reshape(P, M, L1, -1)
-    recon = mlp_forward(dec, g.reshape(P, M * L1, -1)).reshape(P, M, L1, D)
-    loss_rec = ((recon - y) ** 2).mean((1, 2, 3))
+    Bu = u @ B.transpose(1, 2).unsqueeze(1)                 # (P, M, L, K)
     gh = g[:, :, 0]
     preds = []
-    for step in range(1, L1):
-        gh = gh @ A.transpose(1, 2) + u[:, :, step - 1] @ B.transpose(1, 2)
+    for step in range(L1 - 1):
+        gh = gh @ A.transpose(1, 2) + Bu[:, :, step]
         preds.append(gh)
     gh = torch.stack(preds, dim=2)                          # (P, M, L, K)
+    # One decoder pass for the reconstructions and the predictions.
+    both = mlp_forward(dec, torch.cat([g, gh], dim=2).reshape(P, M * (2 * L1 - 1), -1))
+    both = both.reshape(P, M, 2 * L1 - 1, D)
+    loss_rec = ((both[:, :, :L1] - y) ** 2).mean((1, 2, 3))
+    loss_pred = ((both[:, :, L1:] - y[:, :, 1:]) ** 2).mean((1, 2, 3))
     loss_lat = ((gh - g[:, :, 1:]) ** 2).mean((1, 2, 3))
-    yh = mlp_forward(dec, gh.reshape(P, M * (L1 - 1), -1)).reshape(P, M, L1 - 1, D)
-    loss_pred = ((yh - y[:, :, 1:]) ** 2).mean((1, 2, 3))
     w = weights
     return w[0] * loss_rec + w[1] * loss_lat + w[2] * loss_pred
 

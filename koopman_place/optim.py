@@ -11,32 +11,52 @@ class BatchedAdam:
     Element-wise it is ``torch.optim.Adam`` (same formula, same defaults); a
     policy whose mask is False keeps its parameters, moments and step count,
     so a skipped step leaves no trace.
+
+    Parameters
+    ----------
+    params : sequence of torch.Tensor
+        Leaf tensors whose leading dimension ``P`` indexes the models.
+    lr : float
+    betas : (float, float)
+    eps : float
+
+    Notes
+    -----
+    The moments of all parameters live in one ``(P, n_params)`` buffer, so a
+    step is a dozen torch operations however many parameter tensors there
+    are; on the small networks of this toolbox the per-operation overhead,
+    not the arithmetic, is the cost.
     """
 
     def __init__(self, params, lr=1e-3, betas=(0.9, 0.999), eps=1e-8):
         self.params = list(params)
         self.lr, (self.beta1, self.beta2), self.eps = lr, betas, eps
-        self.m = [torch.zeros_like(p) for p in self.params]
-        self.v = [torch.zeros_like(p) for p in self.params]
-        self.steps = torch.zeros(self.params[0].shape[0], dtype=torch.float64)
+        P = self.params[0].shape[0]
+        self._sizes = [p[0].numel() for p in self.params]
+        n = sum(self._sizes)
+        dtype = self.params[0].dtype
+        self.m = torch.zeros(P, n, dtype=dtype)
+        self.v = torch.zeros(P, n, dtype=dtype)
+        self.steps = torch.zeros(P, dtype=torch.float64)
 
     @torch.no_grad()
     def step(self, mask):
         """Apply one step to the policies where `mask` (bool, shape (P,)) is True."""
+        P = self.m.shape[0]
+        g = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(P, -1)
+                       for p in self.params], dim=1)
+        mk = mask.view(P, 1)
         self.steps += mask.to(torch.float64)
-        s = torch.clamp(self.steps, min=1.0)
+        s = torch.clamp(self.steps, min=1.0).view(P, 1)
         bc1 = 1 - self.beta1 ** s
         bc2 = 1 - self.beta2 ** s
-        for p, m, v in zip(self.params, self.m, self.v):
-            shape = (-1,) + (1,) * (p.dim() - 1)
-            mk = mask.view(shape)
-            g = p.grad if p.grad is not None else torch.zeros_like(p)
-            g = torch.where(mk, g, torch.zeros((), dtype=g.dtype))
-            m.copy_(torch.where(mk, m * self.beta1 + g * (1 - self.beta1), m))
-            v.copy_(torch.where(mk, v * self.beta2 + g * g * (1 - self.beta2), v))
-            denom = (v.sqrt() / bc2.sqrt().view(shape)) + self.eps
-            update = (self.lr / bc1).view(shape) * m / denom
-            p.copy_(torch.where(mk, p - update, p))
+        g = torch.where(mk, g, torch.zeros((), dtype=g.dtype))
+        self.m = torch.where(mk, self.m * self.beta1 + g * (1 - self.beta1), self.m)
+        self.v = torch.where(mk, self.v * self.beta2 + g * g * (1 - self.beta2), self.v)
+        denom = (self.v.sqrt() / bc2.sqrt()) + self.eps
+        update = torch.where(mk, (self.lr / bc1) * self.m / denom, torch.zeros((), dtype=g.dtype))
+        parts = torch.split(update, self._sizes, dim=1)
+        torch._foreach_sub_(self.params, [u.reshape(p.shape) for u, p in zip(parts, self.params)])
 
     def zero_grad(self):
         for p in self.params:

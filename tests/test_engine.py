@@ -253,6 +253,15 @@ def test_callback_and_bad_config():
     res = train_policy_gradient(plant, _koopman_policy(1), VDP_POLES, seeds=[0],
                                 config=TrainConfig(max_epochs=50, **SMALL), callback=stop_at_3)
     assert seen == [1, 2, 3] and res[0].stop_reason == "callback" and res[0].stop_epoch == 3
+
+    def interrupt(info):
+        if info["epoch"] == 4:
+            raise KeyboardInterrupt
+    with pytest.warns(RuntimeWarning, match="interrupted at epoch 4"):
+        res = train_policy_gradient(plant, _koopman_policy(1), VDP_POLES, seeds=[0],
+                                    config=TrainConfig(max_epochs=50, **SMALL), callback=interrupt)
+    assert res[0].stop_reason == "interrupted" and res[0].stop_epoch == 4
+    assert np.isfinite(res[0].best_validation_error)
     with pytest.raises(ValueError, match="batch_size"):
         TrainConfig(batch_size=1)
     with pytest.raises(ValueError, match="gamma"):
