@@ -1,0 +1,567 @@
+"""Table 1 from stored sweep results: per system, mean +- SE per method, beside the paper's.
+
+The statistics are those of the paper: for each (system, target, method),
+each experiment (seed) contributes the mean of its 50 evaluation errors;
+the table shows the mean of these over seeds and its standard error
+``std(ddof=1) / sqrt(n)``. A cell is bold when its method is the best (lowest
+mean) of the row, or is not different from the best by a paired t-test
+(:func:`scipy.stats.ttest_rel`, paired by seed, two-sided) at 5%; a p-value
+of NaN (fewer than two common seeds, or identical differences) counts as
+not different. The paper's published values (package data
+``koopman_place/data/table1.csv``) are shown beside ours.
+
+Examples
+--------
+>>> from koopman_place import tables
+>>> rows = tables.table_rows(tables.read_records("results/quick"))   # doctest: +SKIP
+>>> print(tables.format_markdown(rows))                              # doctest: +SKIP
+"""
+
+import csv
+import dataclasses
+import datetime
+import io
+import os
+import warnings
+from importlib import resources
+
+import numpy as np
+
+from .sweep import TARGETS, read_manifest, read_records
+
+__all__ = ["METHOD_ORDER", "METHOD_LABELS", "SYSTEM_LABELS", "Cell", "Row", "load_paper_table",
+           "table_rows", "format_markdown", "format_latex", "format_csv", "format_table",
+           "comparison_summary", "summary_lines", "results_markdown", "read_records"]
+
+#: Column order of the paper's Table 1, and the labels of the columns.
+METHOD_ORDER = ("koopman", "sl", "sn", "rl")
+METHOD_LABELS = {"koopman": "Ours", "sl": "SL", "sn": "SN", "rl": "RL"}
+SYSTEM_LABELS = {"vanderpol": "Van der Pol", "fitzhugh_nagumo": "FitzHugh-Nagumo",
+                 "duffing": "Duffing", "rossler": "Rossler"}
+_PAPER_METHOD = {"koopman": "ours", "sl": "sl", "sn": "sn", "rl": "rl"}
+_SYSTEM_ORDER = ("vanderpol", "fitzhugh_nagumo", "duffing", "rossler")
+_BEGIN_DISCUSSION = "<!-- BEGIN DISCUSSION: human-written, read from {path}; edit that file -->"
+_END_DISCUSSION = "<!-- END DISCUSSION -->"
+
+
+def _tkey(abs_lambda, arg_lambda):
+    return (round(float(abs_lambda), 4), round(float(arg_lambda), 4))
+
+
+@dataclasses.dataclass
+class Cell:
+    """One (system, target, method) cell: our statistics and the paper's.
+
+    Attributes
+    ----------
+    mean, se : float
+        Mean over seeds of the per-seed MAE, and its standard error (NaN for one seed).
+    n : int
+        Seeds.
+    bold : bool
+        Best of the row, or not different from the best (paired t-test, 5%).
+    p_value : float
+        p of the paired t-test against the row's best (NaN for the best itself).
+    per_seed : dict
+        ``seed -> MAE`` (mean over the evaluation runs).
+    paper_mae, paper_se : float or None
+    paper_bold : bool or None
+    """
+
+    method: str
+    mean: float = np.nan
+    se: float = np.nan
+    n: int = 0
+    bold: bool = False
+    p_value: float = np.nan
+    per_seed: dict = dataclasses.field(default_factory=dict)
+    paper_mae: object = None
+    paper_se: object = None
+    paper_bold: object = None
+
+
+@dataclasses.dataclass
+class Row:
+    """One target of one system: ``cells[method]`` for every method of METHOD_ORDER."""
+
+    system: str
+    abs_lambda: float
+    arg_lambda: float
+    cells: dict
+
+    @property
+    def best(self):
+        have = [c for c in self.cells.values() if c.n > 0 and np.isfinite(c.mean)]
+        return min(have, key=lambda c: c.mean).method if have else None
+
+
+def load_paper_table():
+    """The paper's Table 1: ``(system, |lambda|, arg lambda, method) -> (mae, se, bold)``.
+
+    Methods are named as in this package (``"koopman"`` for the paper's "Ours").
+    """
+    text = resources.files("koopman_place").joinpath("data", "table1.csv").read_text()
+    back = {v: k for k, v in _PAPER_METHOD.items()}
+    table = {}
+    for row in csv.DictReader(io.StringIO(text)):
+        key = (row["system"],) + _tkey(row["abs_lambda"], row["arg_lambda"]) \
+            + (back[row["method"]],)
+        table[key] = (float(row["mae"]), float(row["se"]), row["bold"].strip() == "1")
+    return table
+
+
+def _collect(records, profile=None):
+    """``(system, abs, arg) -> method -> seed -> mae`` from the finished records."""
+    data, origin = {}, {}
+    for rec in records:
+        if rec.get("status") != "ok" or (profile is not None and rec.get("profile") != profile):
+            continue
+        t = rec["target"]
+        key = (rec["system"],) + _tkey(t["abs"], t["arg"])
+        seeds = data.setdefault(key, {}).setdefault(rec["method"], {})
+        seed = int(rec["seed"])
+        if seed in seeds:
+            other = origin[key + (rec["method"], seed)]
+            raise ValueError(
+                f"two finished results for {rec['system']} {rec['method']} target {t} seed "
+                f"{seed} with different configurations ({other} and {rec['id']}): the folder "
+                f"mixes sweeps; select one with profile=... (--profile) or use separate folders")
+        mae = rec.get("mae")
+        seeds[seed] = np.nan if mae is None else float(mae)
+        origin[key + (rec["method"], seed)] = rec["id"]
+    return data
+
+
+def _ttest_rel(a, b):
+    from scipy import stats
+    if len(a) < 2:
+        return np.nan
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore")
+        return float(stats.ttest_rel(a, b).pvalue)
+
+
+def table_rows(records, *, alpha=0.05, paper=True, profile=None, methods=METHOD_ORDER):
+    """Table 1 rows from run records (see :func:`koopman_place.sweep.read_records`).
+
+    Parameters
+    ----------
+    records : list of dict
+    alpha : float, default 0.05
+        Level of the paired t-test for bold.
+    paper : bool, default True
+        Attach the paper's published values.
+    profile : str, optional
+        Use only the records of this profile.
+    methods : sequence of str
+        Columns, in order.
+
+    Returns
+    -------
+    list of Row
+        Ordered by system (paper order) and target (paper order, others after).
+    """
+    data = _collect(records, profile)
+    ref = load_paper_table() if paper else {}
+    target_order = {_tkey(*t): i for i, t in enumerate(TARGETS)}
+    keys = sorted(data, key=lambda k: (_SYSTEM_ORDER.index(k[0]) if k[0] in _SYSTEM_ORDER
+                                       else len(_SYSTEM_ORDER), k[0],
+                                       target_order.get(k[1:], len(target_order)), k[1:]))
+    rows = []
+    for key in keys:
+        cells = {}
+        for m in methods:
+            per_seed = data[key].get(m, {})
+            vals = np.array([v for v in per_seed.values() if np.isfinite(v)])
+            c = Cell(m, per_seed=dict(sorted(per_seed.items())), n=len(vals))
+            if len(vals):
+                c.mean = float(vals.mean())
+                c.se = float(vals.std(ddof=1) / np.sqrt(len(vals))) if len(vals) > 1 else np.nan
+            if (key + (m,)) in ref:
+                c.paper_mae, c.paper_se, c.paper_bold = ref[key + (m,)]
+            cells[m] = c
+        row = Row(key[0], key[1], key[2], cells)
+        best = row.best
+        for m, c in cells.items():
+            if c.n == 0 or best is None:
+                continue
+            if m == best:
+                c.bold = True
+                continue
+            b = cells[best].per_seed
+            common = [s for s in c.per_seed if s in b and np.isfinite(c.per_seed[s])
+                      and np.isfinite(b[s])]
+            c.p_value = _ttest_rel([c.per_seed[s] for s in common], [b[s] for s in common])
+            c.bold = not (c.p_value < alpha)      # NaN counts as not different
+        rows.append(row)
+    return rows
+
+
+# --------------------------------------------------------------- formats
+
+def _num(x, digits=3):
+    return "nan" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
+
+
+def _n_seeds(rows):
+    ns = sorted({c.n for r in rows for c in r.cells.values() if c.n})
+    return ns
+
+
+def _md_cell(c, paper, n_max):
+    if c.n == 0:
+        ours = "—"
+    else:
+        ours = f"{_num(c.mean)} ± {_num(c.se)}"
+        if c.bold:
+            ours = f"**{ours}**"
+        if c.n < n_max:
+            ours += f" [n={c.n}]"
+    if paper and c.paper_mae is not None:
+        ref = f"{c.paper_mae:.3f} ± {c.paper_se:.3f}"
+        ours += f" ({'**' + ref + '**' if c.paper_bold else ref})"
+    return ours
+
+
+def _by_system(rows):
+    out = {}
+    for r in rows:
+        out.setdefault(r.system, []).append(r)
+    return out
+
+
+def format_markdown(rows, paper=True, heading_level=3, legend=True):
+    """Markdown tables, one per system, in the paper's layout.
+
+    Each cell is ``mean ± SE`` over seeds (bold as defined in the module
+    docstring), then the paper's value in parentheses (bold as published).
+    """
+    if not rows:
+        return "_No finished runs._\n"
+    methods = list(rows[0].cells)
+    ns = _n_seeds(rows)
+    n_max = max(ns) if ns else 0
+    parts = []
+    if legend:
+        seeds = f"{n_max} seeds" if len(ns) <= 1 else f"{min(ns)}-{n_max} seeds"
+        text = (f"Mean absolute eigenvalue error ± standard error over {seeds} (each seed: mean "
+                f"over its evaluation runs). **Bold**: the best, or not different from it by a "
+                f"paired t-test over seeds at 5%.")
+        if paper:
+            text += " In parentheses: the paper's Table 1 (bold as published)."
+        parts.append(text + "\n")
+    letters = "abcdefghijklmnopqrstuvwxyz"
+    for i, (system, srows) in enumerate(_by_system(rows).items()):
+        head = "#" * heading_level
+        parts.append(f"{head} ({letters[i % 26]}) {SYSTEM_LABELS.get(system, system)}\n")
+        lines = ["| \\|λ\\| | arg λ | " + " | ".join(METHOD_LABELS.get(m, m) for m in methods)
+                 + " |",
+                 "|---:|---:|" + "|".join(":--" for _ in methods) + "|"]
+        for r in srows:
+            cells = " | ".join(_md_cell(r.cells[m], paper, n_max) for m in methods)
+            lines.append(f"| {r.abs_lambda:.2f} | {r.arg_lambda:.1f} | {cells} |")
+        parts.append("\n".join(lines) + "\n")
+    return "\n".join(parts)
+
+
+def _tex_value(mean, se, bold):
+    text = f"{_num(mean)}$\\pm${_num(se)}"
+    return f"{{\\bfseries {text}}}" if bold else text
+
+
+def format_latex(rows, paper=True):
+    """LaTeX (booktabs) tables, one tabular per system, in one ``table`` environment.
+
+    With `paper`, each method has two sub-columns: ours and the paper's.
+    """
+    methods = list(rows[0].cells) if rows else list(METHOD_ORDER)
+    ns = _n_seeds(rows)
+    per = 2 if paper else 1
+    lines = ["% Generated by `koopman-place table`; do not edit the numbers by hand.",
+             "% Needs \\usepackage{booktabs}.",
+             "\\begin{table}[t]", "  \\centering",
+             f"  \\caption{{Mean absolute errors of eigenvalues and standard errors over "
+             f"{max(ns) if ns else 0} experiments. Bold: not different from the best at the 5\\% "
+             f"level by a paired t-test." + (" Paper: Iwata \\& Kawahara, Table 1." if paper
+                                            else "") + "}",
+             "  \\small"]
+    letters = "abcdefghijklmnopqrstuvwxyz"
+    for i, (system, srows) in enumerate(_by_system(rows).items()):
+        lines.append(f"  ({letters[i % 26]}) {SYSTEM_LABELS.get(system, system)}\\\\[2pt]")
+        lines.append("  \\begin{tabular}{rr" + "l" * (per * len(methods)) + "}")
+        lines.append("    \\toprule")
+        if paper:
+            lines.append("    & & " + " & ".join(f"\\multicolumn{{2}}{{c}}{{{METHOD_LABELS[m]}}}"
+                                                   for m in methods) + " \\\\")
+            lines.append("    " + "".join(f"\\cmidrule(lr){{{3 + 2 * j}-{4 + 2 * j}}}"
+                                          for j in range(len(methods))))
+            lines.append("    $|\\lambda|$ & $\\arg\\lambda$ & "
+                         + " & ".join("ours & paper" for _ in methods) + " \\\\")
+        else:
+            lines.append("    $|\\lambda|$ & $\\arg\\lambda$ & "
+                         + " & ".join(METHOD_LABELS[m] for m in methods) + " \\\\")
+        lines.append("    \\midrule")
+        for r in srows:
+            vals = []
+            for m in methods:
+                c = r.cells[m]
+                vals.append(_tex_value(c.mean, c.se, c.bold) if c.n else "--")
+                if paper:
+                    vals.append(_tex_value(c.paper_mae, c.paper_se, c.paper_bold)
+                                if c.paper_mae is not None else "--")
+            lines.append(f"    {r.abs_lambda:.2f} & {r.arg_lambda:.1f} & " + " & ".join(vals)
+                         + " \\\\")
+        lines.append("    \\bottomrule")
+        lines.append("  \\end{tabular}")
+        lines.append("  \\medskip")
+    lines.append("\\end{table}")
+    return "\n".join(lines) + "\n"
+
+
+def format_csv(rows):
+    """Long-format CSV: one line per (system, target, method), ours and the paper's."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["system", "abs_lambda", "arg_lambda", "method", "mae", "se", "n_seeds", "bold",
+                "p_value", "paper_mae", "paper_se", "paper_bold"])
+
+    def g(x):
+        return "" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.6g}"
+
+    for r in rows:
+        for m, c in r.cells.items():
+            w.writerow([r.system, f"{r.abs_lambda:.2f}", f"{r.arg_lambda:.1f}", m, g(c.mean),
+                        g(c.se), c.n, int(c.bold) if c.n else "", g(c.p_value),
+                        g(c.paper_mae), g(c.paper_se),
+                        "" if c.paper_bold is None else int(c.paper_bold)])
+    return buf.getvalue()
+
+
+def format_table(rows, fmt="markdown", paper=True):
+    """Dispatch to :func:`format_markdown`, :func:`format_latex` or :func:`format_csv`."""
+    if fmt == "markdown":
+        return format_markdown(rows, paper=paper)
+    if fmt == "latex":
+        return format_latex(rows, paper=paper)
+    if fmt == "csv":
+        return format_csv(rows)
+    raise ValueError(f"format must be 'markdown', 'latex' or 'csv', got {fmt!r}")
+
+
+# ------------------------------------------------------------ comparison
+
+def comparison_summary(rows, method="koopman"):
+    """Bold counts and the rows where `method` (Ours) is worse than the paper's own number.
+
+    Returns
+    -------
+    dict
+        ``n_rows``; ``bold`` and ``paper_bold`` (method -> count over the rows
+        present in both); ``worse_than_paper``: list of dicts (system, abs, arg,
+        mean, se, paper_mae, paper_se, diff, z, beyond_2se) where our mean
+        exceeds the paper's, ``z = diff / sqrt(se^2 + paper_se^2)``;
+        ``cells_worse``: method -> (cells worse than the paper, cells compared).
+    """
+    rows_m = [r for r in rows if r.cells.get(method) is not None and r.cells[method].n]
+    methods = list(rows[0].cells) if rows else []
+    bold = {m: sum(bool(r.cells[m].bold) for r in rows_m if r.cells[m].n) for m in methods}
+    both = [r for r in rows_m if r.cells[method].paper_mae is not None]
+    paper_bold = {m: sum(bool(r.cells[m].paper_bold) for r in both) for m in methods}
+    worse = []
+    cells_worse = {}
+    for m in methods:
+        compared = [r for r in rows if r.cells[m].n and r.cells[m].paper_mae is not None]
+        cells_worse[m] = (sum(r.cells[m].mean > r.cells[m].paper_mae for r in compared),
+                          len(compared))
+    for r in both:
+        c = r.cells[method]
+        if c.mean > c.paper_mae:
+            diff = c.mean - c.paper_mae
+            se = 0.0 if not np.isfinite(c.se) else c.se
+            scale = np.hypot(se, c.paper_se)
+            z = diff / scale if scale > 0 else np.inf
+            worse.append({"system": r.system, "abs": r.abs_lambda, "arg": r.arg_lambda,
+                          "mean": c.mean, "se": c.se, "paper_mae": c.paper_mae,
+                          "paper_se": c.paper_se, "diff": diff, "z": z, "beyond_2se": z > 2})
+    return {"method": method, "n_rows": len(rows_m), "n_rows_with_paper": len(both),
+            "bold": bold, "paper_bold": paper_bold, "worse_than_paper": worse,
+            "cells_worse": cells_worse}
+
+
+# ------------------------------------------------------------ RESULTS.md
+
+def _fmt_seconds(s):
+    if s is None:
+        return "unknown"
+    s = int(round(s))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d} (h:mm:ss, {s} s)"
+
+
+def _options_vs_defaults(options):
+    from .design import DesignOptions
+    default = {k: v for k, v in DesignOptions().to_json().items()
+               if k not in ("progress", "callback")}
+    diff = {}
+    for k, v in (options or {}).items():
+        d = default.get(k)
+        if isinstance(d, tuple):
+            d = list(d)
+        if v != d:
+            diff[k] = (v, d)
+    return diff
+
+
+def results_markdown(out, *, discussion=None, command=None, profile=None, alpha=0.05):
+    """The full RESULTS.md document for a results folder, as a string.
+
+    Everything in it is generated from the stored results and the sweep
+    manifest, apart from the discussion section, which is read verbatim from
+    the file `discussion` (default ``OUT/discussion.md``, if it exists).
+
+    Parameters
+    ----------
+    out : str
+        Results folder of :func:`koopman_place.sweep.run_sweep`.
+    discussion : str, optional
+        Path of the human-written discussion (Markdown).
+    command : str, optional
+        The command that generates this document (printed in its header).
+    profile : str, optional
+        Use only the records of this profile.
+    """
+    records = read_records(out)
+    manifest = read_manifest(out)
+    rows = table_rows(records, alpha=alpha, profile=profile)
+    summary = comparison_summary(rows)
+    ok = [r for r in records if r.get("status") == "ok"
+          and (profile is None or r.get("profile") == profile)]
+    failed = [r for r in records if r.get("status") != "ok"
+              and (profile is None or r.get("profile") == profile)]
+    sessions = manifest.get("sessions", [])
+    settings = manifest.get("profile_settings", {})
+    L = []
+    L.append("# Results: reproduction of Table 1 (Iwata & Kawahara)\n")
+    L.append("> **Generated file: do not edit by hand.** Every number below comes from the result "
+             "files in the results folder; regenerate with\n"
+             f"> `{command or 'koopman-place table ' + out + ' --results-md RESULTS.md'}`.\n"
+             "> Only the discussion section is human-written, and it lives in its own file.\n")
+
+    L.append("## Run\n")
+    prof = profile or manifest.get("profile") or sorted({r.get("profile") for r in ok} or {"?"})
+    L.append(f"- **Profile**: `{prof}` — {settings.get('description', '')}")
+    if settings:
+        seeds = manifest.get("selection", {}).get("seeds", [])
+        L.append(f"- **Experiments**: {len(seeds)} seeds ({_seed_text(seeds)}) per (system, "
+                 f"target, method); {settings.get('n_eval_runs')} evaluation runs each; "
+                 f"{manifest.get('eval_seed_rule', '')} (the same runs for every method and "
+                 f"target: paired comparisons).")
+    diff = _options_vs_defaults(manifest.get("design_options"))
+    if diff:
+        L.append("- **Options differing from the paper protocol** (DesignOptions defaults): "
+                 + ", ".join(f"`{k}={v!r}` (paper {d!r})" for k, (v, d) in sorted(diff.items())))
+    elif manifest.get("design_options"):
+        L.append("- **Options**: the paper protocol (DesignOptions defaults).")
+    if sessions:
+        total = sum(s.get("wall_time") or 0.0 for s in sessions)
+        L.append(f"- **Wall time**: {_fmt_seconds(total)} over {len(sessions)} session(s)")
+        for s in sessions:
+            load = s.get("load_average_start")
+            load_txt = f", load average at start {load[0]:.2f}" if load else ""
+            L.append(f"  - `{s.get('command') or '(library call)'}` — {s.get('status')}, "
+                     f"{_fmt_seconds(s.get('wall_time'))}, started {s.get('started')}, "
+                     f"engine {s.get('engine')} with {s.get('workers')} worker(s), "
+                     f"{s.get('n_pending')} runs to do{load_txt}")
+        m = sessions[-1].get("machine", {})
+        L.append(f"- **Machine**: {m.get('cpu', '?')}, {m.get('cpu_count', '?')} cores, "
+                 f"{m.get('platform', '?')}")
+    compute = sum(r.get("wall_time") or 0.0 for r in ok)
+    L.append(f"- **Compute**: {_fmt_seconds(compute)} summed over runs (design share + evaluation)")
+    versions = {}
+    for r in ok:
+        for k, v in (r.get("versions") or {}).items():
+            versions.setdefault(k, set()).add(v)
+    if versions:
+        L.append("- **Versions**: " + ", ".join(f"{k} {'/'.join(sorted(map(str, v)))}"
+                                                for k, v in sorted(versions.items())))
+    commits = sorted({f"{r.get('git_commit')}{' (dirty)' if r.get('git_dirty') else ''}"
+                      for r in ok})
+    if commits:
+        L.append(f"- **Git commit**: {', '.join(commits)}")
+    n_planned = sessions[-1].get("n_planned") if sessions else None
+    missing = "" if n_planned is None else f", {max(0, n_planned - len(ok) - len(failed))} missing"
+    L.append(f"- **Runs**: {len(ok)} finished, {len(failed)} failed{missing}\n")
+
+    L.append("## Summary (generated)\n")
+    L.extend(summary_lines(summary))
+    L.append("")
+
+    L.append("## Table 1\n")
+    L.append(format_markdown(rows, paper=True, heading_level=3))
+
+    if failed:
+        L.append("## Failed runs\n")
+        L.append("| system | method | \\|λ\\| | arg λ | seed | stage | error |")
+        L.append("|---|---|---:|---:|---:|---|---|")
+        for r in failed[:50]:
+            t = r["target"]
+            err = str(r.get("error", "")).replace("|", "\\|")[:200]
+            L.append(f"| {r['system']} | {r['method']} | {t['abs']:.2f} | {t['arg']:.1f} | "
+                     f"{r['seed']} | {r.get('stage')} | {err} |")
+        if len(failed) > 50:
+            L.append(f"\n… and {len(failed) - 50} more (see the result files).")
+        L.append("")
+
+    path = discussion if discussion is not None else os.path.join(out, "discussion.md")
+    L.append("## Discussion\n")
+    L.append(_BEGIN_DISCUSSION.format(path=path))
+    if os.path.exists(path):
+        with open(path) as fh:
+            L.append(fh.read().rstrip() + "\n")
+    else:
+        L.append(f"_No discussion yet. Write it in `{path}` and regenerate this file; the "
+                 f"generator copies that file here verbatim._\n")
+    L.append(_END_DISCUSSION)
+    stamp = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    L.append(f"\n<sub>Generated {stamp} by koopman_place.tables.results_markdown.</sub>\n")
+    return "\n".join(L)
+
+
+def _seed_text(seeds):
+    if not seeds:
+        return "none"
+    if seeds == list(range(seeds[0], seeds[-1] + 1)):
+        return f"{seeds[0]}..{seeds[-1]}"
+    return ", ".join(map(str, seeds))
+
+
+def summary_lines(summary):
+    """Markdown lines for a :func:`comparison_summary`: bold counts, rows worse than the paper."""
+    L = []
+    b, pb = summary["bold"], summary["paper_bold"]
+    n, n_p = summary["n_rows"], summary["n_rows_with_paper"]
+    if not n:
+        return ["_No finished runs of Ours._"]
+    L.append(f"- **Ours is bold in {b.get('koopman', 0)} of {n} rows** (paper: "
+             f"{pb.get('koopman', 0)} of {n_p} for the same rows).")
+    L.append("- Bold counts per method, ours (paper): "
+             + ", ".join(f"{METHOD_LABELS.get(m, m)} {b[m]} ({pb.get(m, 0)})" for m in b) + ".")
+    cw = summary["cells_worse"]
+    L.append("- Cells where our mean is above the paper's: "
+             + ", ".join(f"{METHOD_LABELS.get(m, m)} {k} of {t}" for m, (k, t) in cw.items())
+             + ".")
+    worse = summary["worse_than_paper"]
+    if not worse:
+        L.append("- Ours is nowhere worse than the paper's published value.")
+        return L
+    n_sig = sum(w["beyond_2se"] for w in worse)
+    L.append(f"- **Rows where Ours is worse than the paper's own number: {len(worse)}** "
+             f"({n_sig} by more than 2 combined standard errors):\n")
+    L.append("| system | \\|λ\\| | arg λ | ours | paper | difference | z | > 2 SE |")
+    L.append("|---|---:|---:|---|---|---:|---:|:-:|")
+    for w in worse:
+        z = "inf" if not np.isfinite(w["z"]) else f"{w['z']:.1f}"
+        L.append(f"| {SYSTEM_LABELS.get(w['system'], w['system'])} | {w['abs']:.2f} | "
+                 f"{w['arg']:.1f} | {_num(w['mean'])} ± {_num(w['se'])} | "
+                 f"{w['paper_mae']:.3f} ± {w['paper_se']:.3f} | {w['diff']:+.3f} | {z} | "
+                 f"{'yes' if w['beyond_2se'] else 'no'} |")
+    return L
