@@ -164,6 +164,16 @@ class PolePlacementController:
         Training history (empty for SL and SN apart from the SN fit's losses).
     info : dict
         Training summary: seed, wall time, stop epoch and reason, skipped steps.
+
+    Examples
+    --------
+    >>> import numpy as np, systems
+    >>> ctrl = design_pole_placement(systems.duffing(), [0.9, 0.85], method="sl", n_sequences=5)
+    >>> ctrl(np.zeros(2)).shape, ctrl.F.shape
+    ((1,), (1, 2))
+    >>> Y, U, X = ctrl.simulate(3, T=50)
+    >>> Y.shape, U.shape, X.shape
+    ((3, 50, 2), (3, 49, 1), (3, 50, 2))
     """
 
     def __init__(self, plant, method, poles, policy, *, model=None, decoder=None, history=None,

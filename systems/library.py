@@ -45,8 +45,7 @@ def _build(name, n, make_rhs, p, variant, state_bound, input_bound, initial_stat
 
 
 def vanderpol(variant="standard", *, dt=0.1, noise_std=1e-2, initial_state=((-2, -2), (2, 2)),
-              rk4_substeps=None,
-              integrator_options=None, **params):
+              rk4_substeps=None, integrator_options=None, **params):
     """Van der Pol oscillator with control on x2.
 
     ``x1' = x2``, ``x2' = a x2 (1 - x1^2) - b x1 + u``, with ``a = b = 1``,
@@ -86,7 +85,7 @@ def vanderpol(variant="standard", *, dt=0.1, noise_std=1e-2, initial_state=((-2,
 
 def fitzhugh_nagumo(variant="standard", *, dt=0.1, noise_std=1e-2,
                     initial_state=((-2, -1), (2, 2)), rk4_substeps=None,
-              integrator_options=None, **params):
+                    integrator_options=None, **params):
     """FitzHugh-Nagumo neuron model with control on x2.
 
     Standard (textbook, FitzHugh 1955 / Nagumo 1962):
@@ -94,6 +93,8 @@ def fitzhugh_nagumo(variant="standard", *, dt=0.1, noise_std=1e-2,
     ``variant="printed"`` uses the paper's printed ``c (x1 - a - b x2)``,
     which settles at a fixed point instead of oscillating (SPEC.md decision 2).
     ``a = 0.7, b = 0.8, c = 0.08, I = 0.8``; ``x in [-10, 10]``, ``u in [-5, 5]``.
+    Initial states: ``[-2, 2] x [-1, 2]``, around the limit cycle. Other
+    keywords as in :func:`vanderpol` (8 RK4 substeps by default).
 
     Examples
     --------
@@ -114,13 +115,14 @@ def fitzhugh_nagumo(variant="standard", *, dt=0.1, noise_std=1e-2,
 
 
 def duffing(variant="standard", *, dt=0.1, noise_std=1e-2, initial_state=((-2, -2), (2, 2)),
-            rk4_substeps=None,
-              integrator_options=None, **params):
+            rk4_substeps=None, integrator_options=None, **params):
     """Damped Duffing oscillator with control on x2.
 
     ``x1' = x2``, ``x2' = b x1 - a x1^3 - c x2 + u`` with ``a = 1, b = -1,
     c = 0.5``; ``x in [-5, 5]``, ``u in [-10, 10]``. The paper prints the
-    standard form, so ``variant="printed"`` is the same system.
+    standard form, so ``variant="printed"`` is the same system. Initial
+    states: ``[-2, 2]^2``. Other keywords as in :func:`vanderpol` (12 RK4
+    substeps by default).
 
     Examples
     --------
@@ -140,14 +142,17 @@ def duffing(variant="standard", *, dt=0.1, noise_std=1e-2, initial_state=((-2, -
 
 def rossler(variant="standard", *, dt=0.1, noise_std=1e-2,
             initial_state=((-5, -5, 0), (5, 5, 2)), rk4_substeps=None,
-              integrator_options=None, **params):
+            integrator_options=None, **params):
     """Rossler system with control on x2.
 
     Standard: ``x1' = -x2 - x3``, ``x2' = x1 + a x2 + u``,
     ``x3' = b + x3 (x1 - c)``. ``variant="printed"`` uses the paper's printed
     ``x1' = -x2 - x1``, ``x2' = x1 - a x2 + u``, ``x3' = b + x1 x3 - c x3``,
     which is not chaotic (SPEC.md decision 3). ``a = b = 0.2, c = 5.7``;
-    ``x in [-20, 20]``, ``u in [-10, 10]``.
+    ``x in [-20, 20]``, ``u in [-10, 10]``. Initial states:
+    ``[-5, 5]^2 x [0, 2]``, below the attractor's x3 spikes. Other keywords
+    as in :func:`vanderpol` (40 RK4 substeps by default: the spiking
+    attractor needs them to stay within 1e-6 of CVODES).
 
     Examples
     --------

@@ -11,10 +11,9 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
 FIGURES = ("pzmap", "rlocus", "response")
 
-# Van der Pol always runs (about 10 s); the others take as long each.
-CASES = [pytest.param("vanderpol", id="vanderpol")] + [
-    pytest.param(name, id=name, marks=pytest.mark.slow)
-    for name in ("fitzhugh_nagumo", "duffing", "rossler", "pendulum")]
+# Every example runs in the default suite (about 10 s each on the small budget).
+CASES = [pytest.param(name, id=name)
+         for name in ("vanderpol", "fitzhugh_nagumo", "duffing", "rossler", "pendulum")]
 
 
 def test_every_example_is_tested():
