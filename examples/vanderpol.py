@@ -8,46 +8,21 @@ Run (with koopman_place installed, or ``PYTHONPATH=.`` from the repository root)
 
     python examples/vanderpol.py
 
-Environment:
-
-- ``KOOPMAN_PLACE_EXAMPLE_BUDGET``: ``small`` (a few seconds, for smoke
-  tests), ``moderate`` (default, about a minute: the paper's SN pretraining
-  and up to 2,000 policy-gradient epochs) or ``paper`` (the full protocol,
-  up to 10,000 epochs: a few minutes).
-- ``KOOPMAN_PLACE_EXAMPLE_OUT``: folder for the PNGs (default ``examples/out``).
-- ``SHOW=1`` opens the figures; by default they are only saved.
+Environment: ``KOOPMAN_PLACE_EXAMPLE_BUDGET`` (small | moderate | paper),
+``KOOPMAN_PLACE_EXAMPLE_OUT`` and ``SHOW=1``; see ``examples/_session.py``.
 """
 
-import os
-import pathlib
-
-import matplotlib
-import numpy as np
-import torch
-
-if os.environ.get("SHOW", "0") != "1":
-    matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+import numpy as np
 
 import koopman_place as kp
 import systems
 from koopman_place import pole_map, pzmap, response_plot, rlocus
 from koopman_place import poles_from_spec, spec_from_poles
 
-torch.set_num_threads(1)
-BUDGETS = {
-    "small": dict(max_epochs=50, eval_every=10, patience=50, pretrain_epochs=5, n_sequences=20),
-    "moderate": dict(max_epochs=2000, patience=1000),
-    "paper": dict(),
-}
-budget = os.environ.get("KOOPMAN_PLACE_EXAMPLE_BUDGET", "moderate")
-if budget not in BUDGETS:
-    raise SystemExit(f"KOOPMAN_PLACE_EXAMPLE_BUDGET must be one of {sorted(BUDGETS)}, "
-                     f"got {budget!r}")
-options = BUDGETS[budget]
-out = pathlib.Path(os.environ.get("KOOPMAN_PLACE_EXAMPLE_OUT",
-                                  pathlib.Path(__file__).resolve().parent / "out"))
-out.mkdir(parents=True, exist_ok=True)
+from _session import example_setup   # budget, output folder, SHOW (examples/_session.py)
+
+budget, options, out, show = example_setup()
 
 # %% The plant: x1' = x2, x2' = (1 - x1^2) x2 - x1 + u, |u| <= 5, sampled at dt = 0.1 s.
 plant = systems.vanderpol()
@@ -87,5 +62,5 @@ pzmap(data, grid=True).figure.savefig(out / "vanderpol_pzmap.png", dpi=110)
 rlocus(ctrl).figure.savefig(out / "vanderpol_rlocus.png", dpi=110)
 response_plot(ctrl, n_runs=3, seed=0).figure.savefig(out / "vanderpol_response.png", dpi=110)
 print(f"figures saved in {out}")
-if os.environ.get("SHOW", "0") == "1":
+if show:
     plt.show()

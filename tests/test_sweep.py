@@ -232,7 +232,7 @@ def _interrupt(cmd, out, sig, group):
     runs = os.path.join(out, "runs")
     deadline = time.time() + 120
     try:
-        while time.time() < deadline and proc.poll() is None:
+        while proc.poll() is None and deadline > time.time():   # a timeout, not a timing assertion
             if os.path.isdir(runs) and any(n.endswith(".json") for n in os.listdir(runs)):
                 break
             time.sleep(0.01)
@@ -244,7 +244,7 @@ def _interrupt(cmd, out, sig, group):
             proc.send_signal(sig)
         proc.wait(timeout=60)
         # The pool workers of the group die (and are reaped) a moment after the parent.
-        while time.time() < deadline:
+        while deadline > time.time():
             try:
                 os.killpg(proc.pid, 0)
             except ProcessLookupError:
