@@ -201,8 +201,7 @@ def _errors(Y, targets_per_run, delay):
     return eigenvalue_error(torch.from_numpy(np.ascontiguousarray(targets_per_run)), lam).numpy()
 
 
-def evaluate_policies(plant, policy, targets, n_runs=50, seed=123, T=200, delay=5,
-                      index=None):
+def evaluate_policies(plant, policy, targets, n_runs=50, seed=123, T=200, delay=5):
     """Eigenvalue errors of deterministic closed-loop runs, ``(P, n_runs)``.
 
     Every policy runs from the same initial states with the same measurement
@@ -217,20 +216,16 @@ def evaluate_policies(plant, policy, targets, n_runs=50, seed=123, T=200, delay=
     n_runs : int, default 50
     seed : int or numpy.random.Generator, default 123
     T, delay : int
-    index : sequence of int, optional
-        Evaluate only these policies of the batch.
     """
     P = policy.n_policies
     targets = check_pole_batch(np.broadcast_to(np.asarray(targets, dtype=complex),
                                                (P, np.shape(targets)[-1])), name="targets")
-    idx = np.arange(P) if index is None else np.asarray(index, dtype=np.int64)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     x0 = plant.sample_initial_states(n_runs, rng)
     ey = plant.measurement_noise(rng, n_runs, T)
-    pidx = np.repeat(idx, n_runs)
-    Y, _, _ = closed_loop_runs(plant, policy, np.tile(x0, (len(idx), 1)), T, pidx,
-                               np.tile(ey, (len(idx), 1, 1)))
-    return _errors(Y, targets[pidx], delay).reshape(len(idx), n_runs)
+    pidx = np.repeat(np.arange(P), n_runs)
+    Y, _, _ = closed_loop_runs(plant, policy, np.tile(x0, (P, 1)), T, pidx, np.tile(ey, (P, 1, 1)))
+    return _errors(Y, targets[pidx], delay).reshape(P, n_runs)
 
 
 def policy_gradient_loss(layers, Y, U, rewards, sigma, gamma):
@@ -333,9 +328,7 @@ def train_policy_gradient(plant, policy, targets, seeds, config=None, callback=N
     def validate(epoch):
         nonlocal n_val_done
         idx = np.flatnonzero(active)
-        with torch.no_grad():
-            layers, _ = policy.layers()
-        theta = flatten_layers(layers)
+        theta = policy.theta()
         pidx = np.repeat(idx, n_val)
         rows = (pidx * n_val) + np.tile(np.arange(n_val), len(idx))
         Y, _, _ = sim.closed_loop(x0_val[rows], theta, T, pidx, ey_val[rows])
@@ -369,8 +362,7 @@ def train_policy_gradient(plant, policy, targets, seeds, config=None, callback=N
             idx = np.flatnonzero(active)
             Pa = len(idx)
             layers, ok = policy.layers()
-            with torch.no_grad():
-                theta = flatten_layers(layers)
+            theta = flatten_layers(layers)
             x0, ey, eu = _draw(plant, [train_rngs[p] for p in idx], B, T, sigma)
             pidx = np.repeat(idx, B)
             Y, U, _ = sim.closed_loop(x0, theta, T, pidx, ey, eu)

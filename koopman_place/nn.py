@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 __all__ = ["mlp_init", "mlp_forward", "flatten_layers", "n_layer_params", "mlp_casadi",
-           "generator_for"]
+           "generator_for", "batch_of_two"]
 
 
 def generator_for(seed):
@@ -94,11 +94,8 @@ def mlp_forward(layers, y):
     """
     single = y.shape[0] == 1
     if single:
-        # MKL computes a batch of one on its plain-GEMM path, which rounds
-        # differently from its batched path; evaluating a batch of two keeps
-        # a model's numbers independent of how many models share its batch.
-        y = y.expand(2, *y.shape[1:])
-        layers = [(W.expand(2, *W.shape[1:]), b.expand(2, *b.shape[1:])) for W, b in layers]
+        y, *flat = batch_of_two(y, *[t for layer in layers for t in layer])
+        layers = list(zip(flat[::2], flat[1::2]))
     h = y
     last = len(layers) - 1
     for i, (W, b) in enumerate(layers):
@@ -106,6 +103,17 @@ def mlp_forward(layers, y):
         if i < last:
             h = torch.relu(h)
     return h[:1] if single else h
+
+
+def batch_of_two(*tensors):
+    """Expand tensors with a leading (model) dimension of 1 to 2, as views.
+
+    MKL computes a batch of one on its plain-GEMM path, which rounds
+    differently from its batched path. Evaluating a single model as a batch
+    of two (and keeping the first) makes a model's numbers independent of
+    how many models share its batch, which the engine relies on.
+    """
+    return [t.expand(2, *t.shape[1:]) for t in tensors]
 
 
 def n_layer_params(sizes):

@@ -12,7 +12,7 @@ import torch
 
 from ._validation import check_pole_batch
 from .acker import acker
-from .nn import flatten_layers, mlp_forward
+from .nn import batch_of_two, flatten_layers, mlp_forward
 
 __all__ = ["PolicyBatch", "KoopmanPolicy", "MLPPolicy"]
 
@@ -161,9 +161,7 @@ class KoopmanPolicy(PolicyBatch):
                              self._poles_t)
         single = A.shape[0] == 1
         if single:
-            # As in nn.mlp_forward: a batch of two takes the same (batched) BLAS
-            # path whatever the batch size, so results do not depend on it.
-            A, B, W, b, poles = (t.expand(2, *t.shape[1:]) for t in (A, B, W, b, poles))
+            A, B, W, b, poles = batch_of_two(A, B, W, b, poles)
         F, cond = acker(A, B, poles, max_cond=self.max_cond, safe=True)
         # u = -F (W h + b): the gain folds into the encoder's output layer.
         last = (-(F @ W), -(F @ b.unsqueeze(-1)).squeeze(-1))
