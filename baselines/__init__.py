@@ -1,14 +1,17 @@
-"""The paper's comparison methods, composed from the core's pieces.
+"""The comparison methods, composed from the core's pieces.
 
 - :mod:`baselines.sl`: least-squares linear identification, then Ackermann, fixed.
 - :mod:`baselines.sn`: Koopman-autoencoder identification, then Ackermann, fixed.
 - :mod:`baselines.rl`: model-free REINFORCE with a plain MLP policy.
 
-Use them through ``koopman_place.design_pole_placement(system, poles, method=...)``.
+Each module registers its method in :mod:`koopman_place.registry` (the package
+metadata lists them as ``koopman_place.methods`` entry points, so
+``koopman_place.design_pole_placement(system, poles, method="sl")`` finds them
+without importing this package).
 """
 
 from .rl import design_rl
 from .sl import design_sl
-from .sn import wrap_sn
+from .sn import design_sn
 
-__all__ = ["design_sl", "wrap_sn", "design_rl"]
+__all__ = ["design_sl", "design_sn", "design_rl"]

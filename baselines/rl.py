@@ -2,15 +2,16 @@
 
 import time
 
-from koopman_place.design import PolePlacementController
+from koopman_place.controller import PolePlacementController
 from koopman_place.engine import train_policy_gradient
 from koopman_place.nn import mlp_init
 from koopman_place.policies import MLPPolicy
+from koopman_place.registry import MethodSpec, register_method
 
-__all__ = ["design_rl"]
+__all__ = ["design_rl", "METHOD"]
 
 
-def design_rl(plant, jobs, options):
+def design_rl(plant, jobs, options, *, cache=None):
     """RL controllers for each ``(poles, seed)`` job, trained as one batch.
 
     Same engine, reward, exploration and early stopping as the proposed
@@ -36,3 +37,8 @@ def design_rl(plant, jobs, options):
                   "best_validation_error": res.best_validation_error},
             options=options))
     return out
+
+
+METHOD = register_method(MethodSpec(
+    "rl", design_rl, trains=True,
+    summary="model-free REINFORCE with a plain ReLU MLP policy D -> 8 -> 2 -> J"))

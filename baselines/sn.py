@@ -1,38 +1,47 @@
 """SN: Koopman-autoencoder identification, then Ackermann on the latent model, fixed.
 
-The autoencoder fit itself is in the core (:func:`koopman_place.identify_sn`),
-because the proposed method is pretrained with it.
+The autoencoder fit itself is in the core
+(:func:`koopman_place.identification.identify_sn`), because the proposed
+method is pretrained with it; a sweep fits once per seed for both.
 """
 
-from koopman_place.design import PolePlacementController, _model_of
+import time
 
-__all__ = ["wrap_sn"]
+from koopman_place.controller import PolePlacementController, model_from_policy
+from koopman_place.koopman import decoder_of, koopman_policy_from_fits, sn_fits_for
+from koopman_place.registry import MethodSpec, register_method
+
+__all__ = ["design_sn", "METHOD"]
 
 
-def wrap_sn(plant, jobs, policy, sn_fits, options, sn_wall_time):
-    """SN controllers ``u = -acker(A, B, poles) psi(y)`` from the fitted autoencoders.
+def design_sn(plant, jobs, options, *, cache):
+    """SN controllers ``u = -acker(A, B, poles) psi(y)`` for each ``(poles, seed)`` job.
 
     Parameters
     ----------
     plant : systems.ControlSystem
     jobs : list of (poles, seed)
-    policy : koopman_place.policies.KoopmanPolicy
-        One member per job, built from the fit of the job's seed.
-    sn_fits : dict
-        ``seed -> AutoencoderFit``.
-    options : koopman_place.design.DesignOptions
-    sn_wall_time : float
-        Time spent fitting, shared among the jobs.
+    options : koopman_place.DesignOptions
+    cache : dict
+        ``cache["sn_fits"]``: SN fits by seed, reused and filled.
     """
+    t0 = time.perf_counter()
+    sn_fits = sn_fits_for(plant, jobs, options, cache)
+    t_sn = time.perf_counter() - t0
+    policy = koopman_policy_from_fits(jobs, sn_fits, options)
     out = []
     for j, (target, seed) in enumerate(jobs):
         fit = sn_fits[seed]
         out.append(PolePlacementController(
-            plant, "sn", target, policy.select(j), model=_model_of(policy, j),
-            decoder=[(W[0].numpy().copy(), b[0].numpy().copy()) for W, b in fit.decoder_layers],
-            history={k: v[0] for k, v in fit.history.items()},
-            info={"seed": seed, "wall_time": sn_wall_time / len(jobs),
+            plant, "sn", target, policy.select(j), model=model_from_policy(policy, j),
+            decoder=decoder_of(fit), history={k: v[0] for k, v in fit.history.items()},
+            info={"seed": seed, "wall_time": t_sn / len(jobs),
                   "sn_best_epoch": int(fit.best_epoch[0]),
                   "sn_validation_loss": float(fit.validation_loss[0])},
             options=options))
     return out
+
+
+METHOD = register_method(MethodSpec(
+    "sn", design_sn, single_input=True,
+    summary="Koopman-autoencoder identification, then Ackermann on the latent model, fixed"))

@@ -208,7 +208,7 @@ def bench_projection(stop_runs, n_epochs):
         print(f"    {name:16s} per policy-epoch (60 at once, validation included): "
               f"ours {ck * 1e3:5.2f} ms, RL {cr * 1e3:5.2f} ms")
     if stop_runs:
-        from koopman_place.design import design_many
+        from koopman_place import design_many
         t = time.perf_counter()
         plant = systems.vanderpol()
         jobs = [(_pair(lam), s) for s in range(stop_runs) for lam in TARGETS]

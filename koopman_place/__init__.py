@@ -9,11 +9,15 @@ controlled nonlinear plant approach the target poles.
 """
 
 from .acker import ControllabilityError, acker, acker_np
-from .design import (METHODS, DesignOptions, PolePlacementController, design_many,
-                     design_pole_placement, identify_sn, load_controller)
+from . import koopman as _koopman  # noqa: F401  (registers the proposed method)
+from .controller import PolePlacementController, load_controller
+from .design import design_many, design_pole_placement
+from .options import DesignOptions
+from .registry import MethodSpec, available_methods, get_method, register_method
 from .dmd import eigenvalue_error, hankel_dmd_eigvals
 from .engine import TrainConfig, TrainResult, evaluate_policies, train_policy_gradient
-from .identification import AutoencoderConfig, fit_koopman_autoencoder, fit_linear_model
+from .identification import (AutoencoderConfig, fit_koopman_autoencoder, fit_linear_model,
+                             identification_data, identify_sn)
 from .plots import (PoleMapData, RootLocusData, pole_map, pole_map_plot, pzmap, response_plot,
                     rlocus, root_locus, root_locus_map, root_locus_plot)
 from .simulator import FastSimulator
@@ -23,7 +27,8 @@ __version__ = "0.1.0"
 
 __all__ = ["acker", "acker_np", "ControllabilityError", "hankel_dmd_eigvals", "eigenvalue_error",
            "design_pole_placement", "design_many", "PolePlacementController", "DesignOptions",
-           "load_controller", "METHODS", "identify_sn", "TrainConfig", "TrainResult",
+           "load_controller", "available_methods", "get_method", "register_method", "MethodSpec",
+           "identify_sn", "identification_data", "TrainConfig", "TrainResult",
            "train_policy_gradient", "evaluate_policies", "fit_linear_model",
            "fit_koopman_autoencoder", "AutoencoderConfig", "FastSimulator",
            "poles_from_spec", "spec_from_poles", "PoleSpec", "pole_map", "pole_map_plot", "pzmap",

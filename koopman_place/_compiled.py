@@ -29,9 +29,15 @@ _i_ptr = ctypes.POINTER(ctypes.c_longlong)
 
 
 def cache_dir():
-    """Folder of compiled libraries: ``$KOOPMAN_PLACE_CACHE`` or ``~/.cache/koopman_place``."""
-    path = os.environ.get("KOOPMAN_PLACE_CACHE") or os.path.join(
-        os.path.expanduser("~"), ".cache", "koopman_place")
+    """Folder of compiled libraries.
+
+    ``$KOOPMAN_PLACE_CACHE`` if set, else ``$XDG_CACHE_HOME/koopman_place``,
+    else ``~/.cache/koopman_place``; a per-user folder in the temporary
+    directory when none of these is writable. Libraries are named by a hash
+    of their source, so the folder can be deleted at any time.
+    """
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    path = os.environ.get("KOOPMAN_PLACE_CACHE") or os.path.join(base, "koopman_place")
     try:
         os.makedirs(path, exist_ok=True)
         if os.access(path, os.W_OK):
@@ -55,17 +61,13 @@ def compiler_available():
 def _generate(functions):
     """C source of `functions` (CasADi), without header or main."""
     with tempfile.TemporaryDirectory() as tmp:
-        cwd = os.getcwd()
-        os.chdir(tmp)
-        try:
-            cg = ca.CodeGenerator("kp_gen.c", {"with_header": False, "casadi_int": "long long int"})
-            for f in functions:
-                cg.add(f)
-            cg.generate()
-            with open("kp_gen.c") as fh:
-                return fh.read()
-        finally:
-            os.chdir(cwd)
+        cg = ca.CodeGenerator("kp_gen.c", {"with_header": False, "casadi_int": "long long int"})
+        for f in functions:
+            cg.add(f)
+        # The prefix puts the file in the temporary folder; no change of the working directory.
+        cg.generate(tmp + os.sep)
+        with open(os.path.join(tmp, "kp_gen.c")) as fh:
+            return fh.read()
 
 
 def build_library(functions, driver_source):

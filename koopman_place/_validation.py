@@ -4,7 +4,7 @@ import numbers
 
 import numpy as np
 
-__all__ = ["check_poles", "check_pole_batch", "poly_from_poles", "as_float_array",
+__all__ = ["check_poles", "check_pole_batch", "poly_from_poles", "as_float_array", "complete_pole_set",
            "as_positive_int", "POLE_RTOL"]
 
 #: Relative tolerance for deciding that a pole is real, or that two poles are a
@@ -329,3 +329,43 @@ def _poly_from_canonical(p):
         c = coeffs[..., :deg + 1].copy()
         coeffs[..., 1:deg + 2] -= p[..., -1, None].real * c
     return coeffs
+
+
+def complete_pole_set(poles, n, extra_poles=None, name="method 'sl'"):
+    """The targets plus extra poles, for a model of dimension ``n`` > ``len(poles)``.
+
+    With ``extra_poles=None``, one real pole at ``0.5 max|lambda|`` is added
+    for each missing dimension (decision D6 of the README).
+
+    Parameters
+    ----------
+    poles : numpy.ndarray of complex, shape (K,)
+        Checked target set.
+    n : int
+        Dimension of the model the poles are placed on.
+    extra_poles : array_like of complex, optional
+    name : str
+        The design, for error messages.
+
+    Returns
+    -------
+    numpy.ndarray of complex, shape (n,)
+
+    Examples
+    --------
+    >>> complete_pole_set(np.array([0.9 + 0.1j, 0.9 - 0.1j]), 3)
+    array([0.9+0.1j   , 0.9-0.1j   , 0.4527693+0.j])
+    """
+    K = len(poles)
+    if extra_poles is None:
+        if K > n:
+            raise ValueError(f"{name} places poles on a {n}-dimensional model, so it takes at "
+                             f"most {n} poles, got {K}")
+        extra = np.full(n - K, 0.5 * np.max(np.abs(poles)), dtype=complex)
+    else:
+        extra = check_poles(extra_poles, name="extra_poles")
+    full = np.concatenate([poles, extra])
+    if len(full) != n:
+        raise ValueError(f"{name} needs {n} poles for its {n}-dimensional model: got "
+                         f"{K} target poles and {len(extra)} extra_poles")
+    return check_poles(full, n=n, name="poles + extra_poles")

@@ -60,7 +60,7 @@ def _setting(text):
 
 def build_parser():
     """The argument parser of ``koopman-place``."""
-    from .sweep import PROFILES
+    from .experiments import PROFILES
     p = argparse.ArgumentParser(
         prog="koopman-place",
         description="Data-driven pole placement via Koopman invariant subspaces: reproduce the "
@@ -136,14 +136,14 @@ def _command_line(argv):
 
 
 def _write(path, text):
-    from .sweep import write_atomic
+    from .experiments import write_atomic
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     write_atomic(path, text)
 
 
 def _report(out, profile=None, command=None):
-    from . import tables
+    from .experiments import tables
     rows = tables.table_rows(tables.read_records(out), profile=profile)
     table = tables.format_markdown(rows)
     _write(os.path.join(out, "table.md"), table)
@@ -155,8 +155,8 @@ def _report(out, profile=None, command=None):
 
 
 def _reproduce(args, argv):
-    from .sweep import get_profile, run_sweep
-    from .design import DesignOptions
+    from .experiments import get_profile, run_sweep
+    from .options import DesignOptions
     profile = get_profile(args.profile)
     options = dict(args.settings)
     if options:
@@ -181,7 +181,7 @@ def _reproduce(args, argv):
     if not args.no_report:
         print(_report(report.out))
     if not args.no_figures:
-        from .figures import make_figures
+        from .experiments.figures import make_figures
         try:
             paths = make_figures(report.out, systems=args.systems)
             print(f"figures: {', '.join(paths)}", file=sys.stderr)
@@ -199,7 +199,7 @@ def _reproduce(args, argv):
 
 
 def _table(args):
-    from . import tables
+    from .experiments import tables
     if not os.path.isdir(os.path.join(args.dir, "runs")):
         print(f"koopman-place: error: {args.dir} holds no results (no runs/ folder)",
               file=sys.stderr)
@@ -229,14 +229,14 @@ def _table(args):
 
 
 def _figures(args):
-    from .figures import make_figures
+    from .experiments.figures import make_figures
     for path in make_figures(args.dir, args.out):
         print(path)
     return 0
 
 
 def _profiles():
-    from .sweep import PROFILES
+    from .experiments import PROFILES
     for name, p in PROFILES.items():
         opts = ", ".join(f"{k}={v}" for k, v in p.options.items()) or "DesignOptions defaults"
         print(f"{name}: {p.description}\n    seeds={p.n_seeds} eval_runs={p.n_eval_runs} "

@@ -42,7 +42,7 @@ def default_sigma(plant):
 
 @dataclasses.dataclass
 class TrainConfig:
-    """Settings of policy-gradient training; defaults follow the paper (SPEC.md).
+    """Settings of policy-gradient training; defaults follow the paper.
 
     Attributes
     ----------
@@ -64,7 +64,7 @@ class TrainConfig:
     delay : int
         Hankel DMD delay (paper: 5). The DMD rank is the number of target poles.
     eval_every : int
-        Epochs between validations, E (our choice: 20; SPEC.md decision 7).
+        Epochs between validations, E (our choice: 20; decision D7 of the README).
     patience : int
         Stop a policy after this many epochs without a validation
         improvement (our choice: 2,000 epochs, i.e. 100 validations).

@@ -16,7 +16,8 @@ from ._validation import as_float_array
 from .nn import generator_for, mlp_forward, mlp_init
 from .optim import BatchedAdam
 
-__all__ = ["fit_linear_model", "AutoencoderConfig", "AutoencoderFit", "fit_koopman_autoencoder"]
+__all__ = ["fit_linear_model", "AutoencoderConfig", "AutoencoderFit", "fit_koopman_autoencoder",
+           "identification_data", "identify_sn"]
 
 
 def _check_data(Y, U):
@@ -316,3 +317,71 @@ def fit_koopman_autoencoder(Y, U, seeds, config=None):
                           validation_loss=best_val,
                           history={"train_loss": hist_tr[:, :n_epochs],
                                    "validation_loss": hist_va[:, :n_epochs]})
+
+
+def identification_data(plant, seeds, n_sequences=100, T=200, integrator="fast"):
+    """Random-control identification data of each seed, stacked: ``(P, N, T, D)``, ``(P, N, T-1, J)``.
+
+    Seed ``s`` gives the same draws as ``plant.random_control_data(n_sequences, T, seed=s)``
+    (initial states, uniform controls within the input bound, then measurement
+    noise, from one generator).
+
+    Parameters
+    ----------
+    plant : systems.ControlSystem
+    seeds : sequence of int
+    n_sequences, T : int
+    integrator : {"fast", "cvodes"}, default "fast"
+        ``"fast"`` integrates on the compiled RK4 path of the training engine
+        (tested against CVODES to 1e-6, far below the 1e-2 noise; decision D11
+        of the README); ``"cvodes"`` uses the CVODES reference,
+        :meth:`systems.ControlSystem.random_control_data`.
+
+    Returns
+    -------
+    Y : numpy.ndarray, shape (P, N, T, D)
+    U : numpy.ndarray, shape (P, N, T-1, J)
+
+    Examples
+    --------
+    >>> import systems
+    >>> Y, U = identification_data(systems.vanderpol(), [0, 1], n_sequences=3, T=20)
+    >>> Y.shape, U.shape
+    ((2, 3, 20, 2), (2, 3, 19, 1))
+    """
+    if integrator not in ("fast", "cvodes"):
+        raise ValueError(f"integrator must be 'fast' or 'cvodes', got {integrator!r}")
+    if integrator == "cvodes":
+        data = [plant.random_control_data(n_sequences, T, seed=s) for s in seeds]
+        return np.stack([d[0] for d in data]), np.stack([d[1] for d in data])
+    from .simulator import fast_simulator
+    sim = fast_simulator(plant)
+    lo, hi = plant.input_bounds
+    Ys, Us = [], []
+    for s in seeds:
+        rng = np.random.default_rng(s)
+        x0 = plant.sample_initial_states(n_sequences, rng)
+        U = rng.uniform(lo, hi, size=(n_sequences, T - 1, plant.n_inputs))
+        X = sim.open_loop(x0, U)
+        Ys.append(sim.measure(X, plant.measurement_noise(rng, n_sequences, T)))
+        Us.append(U)
+    return np.stack(Ys), np.stack(Us)
+
+
+def identify_sn(plant, seeds, K, options):
+    """SN identification of `plant` for each seed, batched: an :class:`AutoencoderFit`.
+
+    The data of seed ``s`` is :func:`identification_data` of that seed with
+    ``options.n_sequences`` sequences of ``options.T`` samples.
+
+    Parameters
+    ----------
+    plant : systems.ControlSystem
+    seeds : sequence of int
+    K : int
+        Latent dimension (the number of target poles).
+    options : koopman_place.DesignOptions
+    """
+    Y, U = identification_data(plant, seeds, options.n_sequences, options.T,
+                               integrator=options.data_integrator)
+    return fit_koopman_autoencoder(Y, U, seeds, options.autoencoder_config(K))

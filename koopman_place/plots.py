@@ -585,7 +585,7 @@ def response_plot(ctrl, n_runs=3, T=None, seed=0, *, x0=None, integrator="fast",
 # ---------------------------------------------------------------- helpers
 
 def _check_controller(ctrl, name):
-    from .design import PolePlacementController
+    from .controller import PolePlacementController
     if not isinstance(ctrl, PolePlacementController):
         raise TypeError(f"{name} must be a PolePlacementController (from "
                         f"design_pole_placement), got {type(ctrl).__name__}")

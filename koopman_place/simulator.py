@@ -9,7 +9,6 @@ check that both agree to 1e-6 over 200 steps.
 """
 
 import ctypes
-import weakref
 
 import casadi as ca
 import numpy as np
@@ -332,12 +331,14 @@ def _ll(v):
     return ctypes.c_longlong(int(v))
 
 
-_CACHE = weakref.WeakKeyDictionary()
-
-
 def fast_simulator(plant, layer_sizes=None, substeps=None):
-    """A cached :class:`FastSimulator` for `plant` (one per layer layout and substep count)."""
-    per_plant = _CACHE.setdefault(plant, {})
+    """A cached :class:`FastSimulator` for `plant` (one per layer layout and substep count).
+
+    The cache lives on the plant object, so it is freed with the plant (a
+    global weak-key cache would keep every plant alive through its
+    simulators, which refer back to it).
+    """
+    per_plant = plant.__dict__.setdefault("_koopman_place_simulators", {})
     key = (None if layer_sizes is None else tuple(int(s) for s in layer_sizes), substeps)
     if key not in per_plant:
         per_plant[key] = FastSimulator(plant, layer_sizes, substeps)

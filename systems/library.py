@@ -56,9 +56,9 @@ def vanderpol(variant="standard", *, dt=0.1, noise_std=1e-2, initial_state=((-2,
     ----------
     variant : {"standard", "printed"}
     dt, noise_std : float
-        Sample time and measurement noise std (SPEC.md decision 1: dt = 0.1 s).
+        Sample time and measurement noise std (decision D1 of the README: dt = 0.1 s).
     initial_state : pair
-        Box of initial states (SPEC.md decision 4): ``[-2, 2]^2``, around the limit cycle.
+        Box of initial states (decision D4 of the README): ``[-2, 2]^2``, around the limit cycle.
     rk4_substeps : int, optional
         RK4 steps per `dt` of the fast path (default: 14 for this system).
     integrator_options : dict, optional
@@ -91,7 +91,7 @@ def fitzhugh_nagumo(variant="standard", *, dt=0.1, noise_std=1e-2,
     Standard (textbook, FitzHugh 1955 / Nagumo 1962):
     ``x1' = x1 - x1^3/3 - x2 + I``, ``x2' = c (x1 + a - b x2) + u``.
     ``variant="printed"`` uses the paper's printed ``c (x1 - a - b x2)``,
-    which settles at a fixed point instead of oscillating (SPEC.md decision 2).
+    which settles at a fixed point instead of oscillating (decision D2 of the README).
     ``a = 0.7, b = 0.8, c = 0.08, I = 0.8``; ``x in [-10, 10]``, ``u in [-5, 5]``.
     Initial states: ``[-2, 2] x [-1, 2]``, around the limit cycle. Other
     keywords as in :func:`vanderpol` (8 RK4 substeps by default).
@@ -148,7 +148,7 @@ def rossler(variant="standard", *, dt=0.1, noise_std=1e-2,
     Standard: ``x1' = -x2 - x3``, ``x2' = x1 + a x2 + u``,
     ``x3' = b + x3 (x1 - c)``. ``variant="printed"`` uses the paper's printed
     ``x1' = -x2 - x1``, ``x2' = x1 - a x2 + u``, ``x3' = b + x1 x3 - c x3``,
-    which is not chaotic (SPEC.md decision 3). ``a = b = 0.2, c = 5.7``;
+    which is not chaotic (decision D3 of the README). ``a = b = 0.2, c = 5.7``;
     ``x in [-20, 20]``, ``u in [-10, 10]``. Initial states:
     ``[-5, 5]^2 x [0, 2]``, below the attractor's x3 spikes. Other keywords
     as in :func:`vanderpol` (40 RK4 substeps by default: the spiking

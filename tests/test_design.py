@@ -149,9 +149,22 @@ def test_save_load_round_trip(tmp_path):
                                    state_bounds=(-5, 5), input_bounds=(-1, 1), name="custom")
     ctrl = design_pole_placement(custom, POLES, method="sl", n_sequences=5)
     ctrl.save(tmp_path / "custom.npz")
-    with pytest.raises(ValueError, match="pass plant="):
-        load_controller(tmp_path / "custom.npz")
+    # Self-contained: the user-defined plant comes back from its serialised equations.
+    back = load_controller(tmp_path / "custom.npz")
+    assert back.plant.name == "custom" and back.plant is not custom
+    np.testing.assert_array_equal(back(y), ctrl(y))
+    assert back.evaluate(n_runs=3, T=60) == ctrl.evaluate(n_runs=3, T=60)
     np.testing.assert_array_equal(load_controller(tmp_path / "custom.npz", plant=custom)(y), ctrl(y))
+    # A customised paper plant keeps its customisation.
+    plant = systems.vanderpol(initial_state=((-1, -1), (1, 1)), rk4_substeps=20)
+    ctrl = design_pole_placement(plant, POLES, method="sl", n_sequences=5)
+    ctrl.save(tmp_path / "vdp.npz")
+    back = load_controller(tmp_path / "vdp.npz")
+    np.testing.assert_array_equal(back.plant.initial_state, plant.initial_state)
+    assert back.plant.rk4_substeps == 20
+    assert back.evaluate(n_runs=3, T=60) == ctrl.evaluate(n_runs=3, T=60)
+    with pytest.raises(ValueError, match="n_states"):
+        load_controller(tmp_path / "vdp.npz", plant=systems.rossler())
 
 
 def test_same_seed_same_controller():

@@ -10,8 +10,9 @@ import time
 import numpy as np
 import pytest
 
-from koopman_place import sweep
-from koopman_place.sweep import (PROFILES, Profile, clean_stale_temp_files, plan_runs, plan_units,
+from koopman_place import experiments as sweep
+from koopman_place.experiments import store as sweep_store
+from koopman_place.experiments import (PROFILES, Profile, clean_stale_temp_files, plan_runs, plan_units,
                                  read_records, run_config, run_id, run_sweep, write_atomic)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -92,7 +93,7 @@ def test_write_atomic_leaves_no_temp_file(tmp_path):
 def test_stale_temp_files_are_ignored_and_cleaned(tmp_path):
     runs = tmp_path / "runs"
     runs.mkdir()
-    host = sweep._host_tag()
+    host = sweep_store._host_tag()
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
                           capture_output=True, text=True).stdout.strip()
     stale = runs / f".tmp.{dead}.{host}.abc.part"
@@ -267,7 +268,7 @@ def _check_files(out):
 
 def test_resume_after_kill_gives_the_uninterrupted_table(tmp_path):
     """SIGKILL a real sweep (its process group: parent and pool workers) mid-way, resume it."""
-    from koopman_place import tables
+    from koopman_place.experiments import tables
     out = str(tmp_path / "killed")
     code, err = _interrupt(_cli(out, "--workers", "2"), out, signal.SIGKILL, group=True)
     assert code == -signal.SIGKILL, err[-3000:]

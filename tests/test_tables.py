@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from koopman_place import tables
+from koopman_place.experiments import tables
 
 
 def _rec(system, abs_, arg, method, seed, mae, profile="quick"):

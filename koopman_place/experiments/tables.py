@@ -12,7 +12,7 @@ not different. The paper's published values (package data
 
 Examples
 --------
->>> from koopman_place import tables
+>>> from koopman_place.experiments import tables
 >>> rows = tables.table_rows(tables.read_records("results/quick"))   # doctest: +SKIP
 >>> print(tables.format_markdown(rows))                              # doctest: +SKIP
 """
@@ -27,7 +27,8 @@ from importlib import resources
 
 import numpy as np
 
-from .sweep import TARGETS, read_manifest, read_records
+from .profiles import TARGETS
+from .store import read_manifest, read_records
 
 __all__ = ["METHOD_ORDER", "METHOD_LABELS", "SYSTEM_LABELS", "Cell", "Row", "load_paper_table",
            "table_rows", "format_markdown", "format_latex", "format_csv", "format_table",
@@ -142,7 +143,7 @@ def _ttest_rel(a, b):
 
 
 def table_rows(records, *, alpha=0.05, paper=True, profile=None, methods=METHOD_ORDER):
-    """Table 1 rows from run records (see :func:`koopman_place.sweep.read_records`).
+    """Table 1 rows from run records (see :func:`koopman_place.experiments.read_records`).
 
     Parameters
     ----------
@@ -398,7 +399,7 @@ def _fmt_seconds(s):
 
 
 def _options_vs_defaults(options):
-    from .design import DesignOptions
+    from ..options import DesignOptions
     default = {k: v for k, v in DesignOptions().to_json().items()
                if k not in ("progress", "callback")}
     diff = {}
@@ -421,7 +422,7 @@ def results_markdown(out, *, discussion=None, command=None, profile=None, alpha=
     Parameters
     ----------
     out : str
-        Results folder of :func:`koopman_place.sweep.run_sweep`.
+        Results folder of :func:`koopman_place.experiments.run_sweep`.
     discussion : str, optional
         Path of the human-written discussion (Markdown).
     command : str, optional
@@ -522,7 +523,7 @@ def results_markdown(out, *, discussion=None, command=None, profile=None, alpha=
                  f"generator copies that file here verbatim._\n")
     L.append(_END_DISCUSSION)
     stamp = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    L.append(f"\n<sub>Generated {stamp} by koopman_place.tables.results_markdown.</sub>\n")
+    L.append(f"\n<sub>Generated {stamp} by koopman_place.experiments.tables.results_markdown.</sub>\n")
     return "\n".join(L)
 
 

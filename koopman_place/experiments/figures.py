@@ -18,7 +18,8 @@ import os
 
 import numpy as np
 
-from .sweep import TARGETS, read_records
+from .profiles import TARGETS
+from .store import read_records
 from .tables import SYSTEM_LABELS
 
 __all__ = ["figure2", "figure3", "make_figures"]
@@ -120,7 +121,7 @@ def figure3(results, folder=None, method="koopman", seed=0, targets=None):
     """
     import systems as _systems
 
-    from .design import load_controller
+    from ..controller import load_controller
     folder = folder or os.path.join(results, "figures")
     plants = {}
     chosen = _controller_records(read_records(results), method, seed)
