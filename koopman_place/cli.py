@@ -12,6 +12,7 @@ Usage::
                             [--profile NAME]
     koopman-place figures DIR [--out FOLDER]
     koopman-place profiles
+    koopman-place export CONTROLLER.npz (--c DIR [--name NAME] | --onnx FILE | --casadi FILE)
 
 ``python -m koopman_place`` is the same program. ``reproduce`` resumes: run the
 same command again after an interruption and only the missing runs are done.
@@ -128,6 +129,20 @@ def build_parser():
     f.add_argument("--out", metavar="FOLDER", help="output folder (default: DIR/figures)")
 
     sub.add_parser("profiles", help="list the sweep profiles")
+
+    e = sub.add_parser("export", help="deploy a saved controller as C, ONNX or a CasADi Function",
+                       description="Export a controller saved with ctrl.save() (e.g. DIR/"
+                                   "controllers/*.npz of a sweep) for deployment.")
+    e.add_argument("controller", metavar="CONTROLLER.npz")
+    route = e.add_mutually_exclusive_group(required=True)
+    route.add_argument("--c", metavar="DIR", help="write NAME.c and NAME.h (C99, libm only) "
+                                                  "into DIR (created if missing)")
+    route.add_argument("--onnx", metavar="FILE", help="write a float64 ONNX model")
+    route.add_argument("--casadi", metavar="FILE",
+                       help="save a casadi.Function (load with casadi.Function.load)")
+    e.add_argument("--name", default="controller",
+                   help="C symbol prefix and file name, or the CasADi Function name "
+                        "(default: controller)")
     return p
 
 
@@ -244,6 +259,25 @@ def _profiles():
     return 0
 
 
+def _export(args):
+    from . import export, load_controller
+    try:
+        ctrl = load_controller(args.controller)
+        if args.c is not None:
+            os.makedirs(args.c, exist_ok=True)
+            paths = export.export_c(ctrl, args.c, name=args.name)
+        elif args.onnx is not None:
+            paths = [export.export_onnx(ctrl, args.onnx)]
+        else:
+            paths = [export.save_casadi(ctrl, args.casadi, name=args.name)]
+    except (ValueError, TypeError, OSError, ImportError) as exc:
+        print(f"koopman-place: error: {exc}", file=sys.stderr)
+        return 2
+    for path in paths:
+        print(path)
+    return 0
+
+
 def _terminate(signum, frame):
     # SIGTERM as Ctrl-C: the sweep shuts its workers down; finished runs are on disk.
     raise KeyboardInterrupt(f"signal {signum}")
@@ -259,6 +293,8 @@ def main(argv=None):
         return _figures(args)
     if args.command == "profiles":
         return _profiles()
+    if args.command == "export":
+        return _export(args)
     previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         return _reproduce(args, argv)

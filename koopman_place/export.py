@@ -288,11 +288,18 @@ def _bounds_lines(lo, hi):
     return lines
 
 
+def _comment_safe(text):
+    # User-chosen names go into C comments: printable ASCII only, and no comment terminator.
+    text = "".join(c if " " <= c <= "~" else "?" for c in str(text))
+    return text.replace("*/", "* /").replace("/*", "/ *")
+
+
 def _describe(ctrl):
     plant = ctrl.plant
     lo, hi = (np.broadcast_to(np.asarray(v, dtype=np.float64), (plant.n_inputs,))
               for v in plant.input_bounds)
-    return {"plant": str(plant.name), "method": str(ctrl.method), "D": plant.n_outputs,
+    return {"plant": _comment_safe(plant.name), "method": _comment_safe(ctrl.method),
+            "D": plant.n_outputs,
             "J": plant.n_inputs, "dt": float(plant.dt), "lo": lo, "hi": hi,
             "poles": [complex(p) for p in np.atleast_1d(ctrl.poles)]}
 
@@ -386,6 +393,8 @@ int {name}_control(const double *y, double *u)
 
 
 def _no_machine_details(text, what):
+    # CasADi's output is the one part of the files not written here; guard against a
+    # version that starts to record where it ran.
     m = _ABSOLUTE_PATH.search(text)
     if m:
         raise RuntimeError(f"the generated {what} contains an absolute path ({m.group(0)!r})")
@@ -451,8 +460,7 @@ def export_c(ctrl, directory, name="controller"):
     info = _describe(ctrl)
     header = _c_header(name, info, __version__)
     source = _c_source(name, info, generated, f, __version__)
-    for text, what in ((header, f"{name}.h"), (source, f"{name}.c")):
-        _no_machine_details(text, what)
+    _no_machine_details(generated, "CasADi code")
     c_path = os.path.join(directory, f"{name}.c")
     h_path = os.path.join(directory, f"{name}.h")
     _write_atomic(h_path, header.encode(), "directory")
