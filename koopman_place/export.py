@@ -29,7 +29,7 @@ import torch
 
 from .nn import flatten_layers, mlp_casadi
 
-__all__ = ["to_casadi", "save_casadi", "export_c", "export_onnx", "C_KEYWORDS"]
+__all__ = ["C_KEYWORDS", "ONNX_OPSET", "export_c", "export_onnx", "save_casadi", "to_casadi"]
 
 #: Reserved words of C89 to C23 (and a few macro names of the C library) that
 #: may not name the exported controller.

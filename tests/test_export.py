@@ -9,6 +9,7 @@ import shutil
 import socket
 import stat
 import subprocess
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -192,7 +193,7 @@ def test_names_in_comments_cannot_break_the_c_code(controllers, tmp_path):
     plant.name = "evil */ int x; /* \u00e9"
     odd = PolePlacementController(plant, "affine */", ctrl.poles, ctrl.policy)
     _, h_file = export.export_c(odd, tmp_path, name="odd")
-    header = open(h_file).read()
+    header = Path(h_file).read_text()
     assert header.count("*/") == header.count("/*")
     if CC is not None:
         lib = _compile(tmp_path, "odd")
@@ -252,10 +253,11 @@ def test_c_code_is_clean_c99_and_links_beside_another(controllers, tmp_path):
                       "  return 0;\n}\n")
     flags = ["-Wall", "-Wextra", "-std=c99", "-pedantic", "-Werror"]
     for src in ("vdp.c", "two.c", "main.c"):
-        r = subprocess.run([CC, *flags, "-c", src], cwd=tmp_path, capture_output=True, text=True)
+        r = subprocess.run([CC, *flags, "-c", src], cwd=tmp_path, capture_output=True, text=True,
+                           check=False)
         assert r.returncode == 0 and r.stderr == "", r.stderr
     r = subprocess.run([CC, "-o", "prog", "vdp.o", "two.o", "main.o", "-lm"], cwd=tmp_path,
-                       capture_output=True, text=True)
+                       capture_output=True, text=True, check=False)
     assert r.returncode == 0, r.stderr
     out = subprocess.run([str(tmp_path / "prog")], capture_output=True, text=True, check=True)
     got = np.array(out.stdout.split(), dtype=float)
@@ -284,7 +286,7 @@ def test_c_return_codes(controllers, tmp_path):
 def test_c_files_document_the_controller_and_hold_no_machine_detail(controllers, tmp_path):
     ctrl = controllers["koopman"]
     c_file, h_file = export.export_c(ctrl, tmp_path, name="vdp")
-    header, source = open(h_file).read(), open(c_file).read()
+    header, source = Path(h_file).read_text(), Path(c_file).read_text()
     assert "int vdp_control(const double *y, double *u);" in header
     for needle in ("Plant:        vanderpol", "Method:       koopman", "dt = 0.1 s", "D = 2",
                    "J = 1", "u[0] in [-5.0, 5.0]", "Target poles: 0.9, 0.8",
@@ -305,7 +307,7 @@ def test_c_files_document_the_controller_and_hold_no_machine_detail(controllers,
 
 def test_c_header_lists_multi_input_bounds(controllers, tmp_path):
     _, h_file = export.export_c(controllers["affine_J2"], tmp_path, name="aff")
-    header = open(h_file).read()
+    header = Path(h_file).read_text()
     assert "u[0] in [-0.5, 2.0]" in header and "u[1] in [-inf, 0.25]" in header
     assert "#define AFF_N_Y 3" in header and "#define AFF_N_U 2" in header
 
