@@ -4,8 +4,8 @@ import numbers
 
 import numpy as np
 
-__all__ = ["check_poles", "check_pole_batch", "poly_from_poles", "as_float_array",
-           "as_positive_int", "POLE_RTOL"]
+__all__ = ["check_poles", "check_pole_batch", "poly_from_poles", "complete_pole_set",
+           "as_float_array", "as_positive_int", "POLE_RTOL"]
 
 #: Relative tolerance for deciding that a pole is real, or that two poles are a
 #: complex-conjugate pair: ``|Im p| <= POLE_RTOL |p|`` and
@@ -138,6 +138,61 @@ def poly_from_poles(poles):
     array([ 1., -2.,  1., -2.])
     """
     return _poly_from_canonical(check_pole_batch(poles))
+
+
+def complete_pole_set(poles, n, extra_poles=None, label="the design"):
+    """The target poles completed to the ``n`` poles of an ``n``-dimensional model.
+
+    A model with more states than target poles needs ``n - K`` more poles.
+    By default they are real, at half the largest target modulus, so they
+    decay faster than the targets and Hankel DMD of rank ``K`` sees the
+    targets.
+
+    Parameters
+    ----------
+    poles : array_like, shape (K,)
+        Target poles, closed under conjugation.
+    n : int
+        Dimension of the model, the number of poles to place.
+    extra_poles : array_like, shape (n - K,), optional
+        The additional poles, closed under conjugation. Default: ``n - K``
+        copies of ``0.5 max |poles|``.
+    label : str, optional
+        Names the caller in error messages.
+
+    Returns
+    -------
+    ndarray of complex128, shape (n,)
+        Targets and extra poles in the canonical order of :func:`check_poles`.
+
+    Raises
+    ------
+    ValueError
+        If there are more than `n` target poles, or targets and `extra_poles`
+        do not add up to `n` poles, or a set is not conjugate-closed.
+
+    Examples
+    --------
+    >>> complete_pole_set([0.8j, -0.8j], 3)
+    array([0. +0.8j, 0. -0.8j, 0.4+0.j ])
+    """
+    n = as_positive_int(n, "n")
+    poles = check_poles(poles)
+    K = len(poles)
+    if extra_poles is None:
+        if K > n:
+            raise ValueError(f"{label} places poles on an {n}-dimensional model, so it takes "
+                             f"at most {n} poles, got {K}")
+        extra = np.full(n - K, 0.5 * np.max(np.abs(poles)), dtype=complex)
+    elif np.size(extra_poles) == 0:
+        extra = np.zeros(0, dtype=complex)
+    else:
+        extra = check_poles(extra_poles, name="extra_poles")
+    full = np.concatenate([poles, extra])
+    if len(full) != n:
+        raise ValueError(f"{label} needs {n} poles for its {n}-dimensional model: got "
+                         f"{K} target poles and {len(extra)} extra_poles")
+    return check_poles(full, n=n, name="poles + extra_poles")
 
 
 def as_float_array(x, name, ndim=None, min_ndim=None):

@@ -1,11 +1,13 @@
 """Hankel dynamic mode decomposition of closed-loop runs, and the eigenvalue error reward."""
 
+import itertools
+
 import numpy as np
 import torch
 
 from ._validation import as_positive_int
 
-__all__ = ["hankel_dmd_eigvals", "eigenvalue_error"]
+__all__ = ["hankel_dmd_eigvals", "eigenvalue_error", "MATCHINGS"]
 
 _EPS = np.finfo(np.float64).eps
 
@@ -127,11 +129,20 @@ def hankel_dmd_eigvals(Y, delay=5, rank=2):
     return _like_input(_sort_eigvals(torch.linalg.eigvals(A_hat)), is_torch, device)
 
 
-def eigenvalue_error(target, estimated):
-    """Mean distance from each target pole to the nearest estimated eigenvalue.
+MATCHINGS = ("nearest", "one-to-one")
 
-    This is ``-r``, the negated reward of the paper:
-    ``err = (1/K) sum_k min_k' |lambda_k - lambdahat_k'|``.
+# Permutation enumeration up to this many estimates; beyond, a loop over
+# scipy's Hungarian solver is cheaper than K! candidate sums.
+_ENUMERATE_MAX = 8
+# Elements of the (batch, permutations, K) cost tensor formed at once.
+_CHUNK_ELEMENTS = 1 << 22
+
+
+def eigenvalue_error(target, estimated, matching="nearest"):
+    """Mean distance from each target pole to its matched estimated eigenvalue.
+
+    With ``matching="nearest"`` this is ``-r``, the negated reward of the
+    paper: ``err = (1/K) sum_k min_k' |lambda_k - lambdahat_k'|``.
 
     Parameters
     ----------
@@ -140,6 +151,11 @@ def eigenvalue_error(target, estimated):
     estimated : array_like or torch.Tensor, shape (..., K')
         Estimated eigenvalues, e.g. from :func:`hankel_dmd_eigvals`. The
         leading dimensions of `target` and `estimated` broadcast.
+    matching : {"nearest", "one-to-one"}, default "nearest"
+        ``"nearest"`` (the paper's): every target is matched to its nearest
+        estimate independently. ``"one-to-one"``: targets are matched to
+        distinct estimates by the assignment of least total distance (as
+        :func:`scipy.optimize.linear_sum_assignment`); needs ``K' >= K``.
 
     Returns
     -------
@@ -153,18 +169,30 @@ def eigenvalue_error(target, estimated):
         If an argument is not numeric.
     ValueError
         If an argument is empty along its last axis, is 0-d, holds
-        non-finite values, or the leading shapes do not broadcast.
+        non-finite values, or the leading shapes do not broadcast; if
+        `matching` is unknown, or is ``"one-to-one"`` with ``K' < K``.
 
     Notes
     -----
-    Every target pole is matched independently, so one estimate may serve
-    several targets: the error of ``{1, 1}`` against ``{1, 0}`` is 0.
+    Under ``"nearest"`` one estimate may serve several targets: the error of
+    the targets ``{1, 1}`` against the estimates ``{1, 0}`` is 0;
+    ``"one-to-one"`` gives 0.5. The
+    one-to-one error is never smaller than the nearest one.
+
+    For ``K' <= 8`` the optimal assignment is found by enumerating all
+    injective maps at once in torch (vectorised over the batch, in chunks);
+    for larger ``K'`` by one :func:`scipy.optimize.linear_sum_assignment`
+    call per batch element.
 
     Examples
     --------
     >>> eigenvalue_error([0.5j, -0.5j], [0.5j, 0.0])
     array(0.25)
+    >>> eigenvalue_error([1, 1], [1, 0]), eigenvalue_error([1, 1], [1, 0], matching="one-to-one")
+    (array(0.), array(0.5))
     """
+    if not isinstance(matching, str) or matching not in MATCHINGS:
+        raise ValueError(f"matching must be one of {MATCHINGS}, got {matching!r}")
     is_torch = isinstance(estimated, torch.Tensor)
     device = estimated.device if is_torch else None
     t = _as_complex128(target, "target")
@@ -174,8 +202,34 @@ def eigenvalue_error(target, estimated):
     except RuntimeError:
         raise ValueError(f"leading shapes of target {tuple(t.shape[:-1])} and estimated "
                          f"{tuple(e.shape[:-1])} do not broadcast") from None
-    err = dist.min(dim=-1).values.mean(dim=-1)
+    if matching == "nearest":
+        err = dist.min(dim=-1).values.mean(dim=-1)
+    else:
+        K, Kp = dist.shape[-2:]
+        if Kp < K:
+            raise ValueError(f"matching='one-to-one' needs at least as many estimated "
+                             f"eigenvalues as targets, got {Kp} estimates for {K} targets")
+        err = _assignment_cost(dist.reshape(-1, K, Kp)).reshape(dist.shape[:-2]) / K
     return _like_input(err, is_torch, device)
+
+
+def _assignment_cost(dist):
+    """Least total cost of assigning rows to distinct columns, per batch element ``(N, K, K')``."""
+    N, K, Kp = dist.shape
+    if Kp > _ENUMERATE_MAX:
+        from scipy.optimize import linear_sum_assignment
+        out = np.empty(N)
+        for i, d in enumerate(dist.numpy()):
+            r, c = linear_sum_assignment(d)
+            out[i] = d[r, c].sum()
+        return torch.from_numpy(out)
+    perms = torch.tensor(list(itertools.permutations(range(Kp), K)), dtype=torch.long)
+    rows = torch.arange(K)
+    out = torch.empty(N, dtype=torch.float64)
+    step = max(1, _CHUNK_ELEMENTS // (len(perms) * K))
+    for s in range(0, N, step):
+        out[s:s + step] = dist[s:s + step][:, rows, perms].sum(-1).min(-1).values
+    return out
 
 
 def _as_real_float64(x, name):

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from ._validation import check_pole_batch
-from .dmd import eigenvalue_error, hankel_dmd_eigvals
+from .dmd import MATCHINGS, eigenvalue_error, hankel_dmd_eigvals
 from .nn import flatten_layers, mlp_forward
 from .optim import BatchedAdam
 from .simulator import fast_simulator
@@ -76,6 +76,9 @@ class TrainConfig:
         Ackermann steps whose controllability matrix is worse conditioned are skipped.
     progress : bool
         Show a tqdm progress bar.
+    matching : {"nearest", "one-to-one"}
+        How the reward matches target poles to DMD eigenvalues
+        (:func:`~koopman_place.dmd.eigenvalue_error`); the paper's is "nearest".
     """
 
     max_epochs: int = 10_000
@@ -91,8 +94,11 @@ class TrainConfig:
     min_delta: float = 0.0
     max_cond: float = 1e8
     progress: bool = False
+    matching: str = "nearest"
 
     def __post_init__(self):
+        if not isinstance(self.matching, str) or self.matching not in MATCHINGS:
+            raise ValueError(f"matching must be one of {MATCHINGS}, got {self.matching!r}")
         for name in ("max_epochs", "batch_size", "T", "delay", "eval_every", "patience",
                      "n_validation"):
             v = getattr(self, name)
@@ -196,12 +202,14 @@ def closed_loop_runs(plant, policy, x0, T, policy_index=None, ey=None, eu=None):
     return sim.closed_loop(x0, policy.theta(), T, policy_index, ey, eu)
 
 
-def _errors(Y, targets_per_run, delay):
+def _errors(Y, targets_per_run, delay, matching="nearest"):
     lam = hankel_dmd_eigvals(torch.from_numpy(Y), delay=delay, rank=targets_per_run.shape[-1])
-    return eigenvalue_error(torch.from_numpy(np.ascontiguousarray(targets_per_run)), lam).numpy()
+    return eigenvalue_error(torch.from_numpy(np.ascontiguousarray(targets_per_run)), lam,
+                            matching=matching).numpy()
 
 
-def evaluate_policies(plant, policy, targets, n_runs=50, seed=123, T=200, delay=5):
+def evaluate_policies(plant, policy, targets, n_runs=50, seed=123, T=200, delay=5,
+                      matching="nearest"):
     """Eigenvalue errors of deterministic closed-loop runs, ``(P, n_runs)``.
 
     Every policy runs from the same initial states with the same measurement
@@ -216,7 +224,11 @@ def evaluate_policies(plant, policy, targets, n_runs=50, seed=123, T=200, delay=
     n_runs : int, default 50
     seed : int or numpy.random.Generator, default 123
     T, delay : int
+    matching : {"nearest", "one-to-one"}, default "nearest"
+        Pole matching of :func:`~koopman_place.dmd.eigenvalue_error`.
     """
+    if not isinstance(matching, str) or matching not in MATCHINGS:
+        raise ValueError(f"matching must be one of {MATCHINGS}, got {matching!r}")
     P = policy.n_policies
     targets = check_pole_batch(np.broadcast_to(np.asarray(targets, dtype=complex),
                                                (P, np.shape(targets)[-1])), name="targets")
@@ -225,7 +237,7 @@ def evaluate_policies(plant, policy, targets, n_runs=50, seed=123, T=200, delay=
     ey = plant.measurement_noise(rng, n_runs, T)
     pidx = np.repeat(np.arange(P), n_runs)
     Y, _, _ = closed_loop_runs(plant, policy, np.tile(x0, (P, 1)), T, pidx, np.tile(ey, (P, 1, 1)))
-    return _errors(Y, targets[pidx], delay).reshape(P, n_runs)
+    return _errors(Y, targets[pidx], delay, matching).reshape(P, n_runs)
 
 
 def policy_gradient_loss(layers, Y, U, rewards, sigma, gamma):
@@ -332,7 +344,7 @@ def train_policy_gradient(plant, policy, targets, seeds, config=None, callback=N
         pidx = np.repeat(idx, n_val)
         rows = (pidx * n_val) + np.tile(np.arange(n_val), len(idx))
         Y, _, _ = sim.closed_loop(x0_val[rows], theta, T, pidx, ey_val[rows])
-        err = _errors(Y, targets[pidx], delay).reshape(len(idx), n_val).mean(1)
+        err = _errors(Y, targets[pidx], delay, config.matching).reshape(len(idx), n_val).mean(1)
         improved = np.zeros(P, dtype=bool)
         improved[idx] = err < best_err[idx] - config.min_delta
         val_epoch[n_val_done] = epoch
@@ -366,7 +378,7 @@ def train_policy_gradient(plant, policy, targets, seeds, config=None, callback=N
             x0, ey, eu = _draw(plant, [train_rngs[p] for p in idx], B, T, sigma)
             pidx = np.repeat(idx, B)
             Y, U, _ = sim.closed_loop(x0, theta, T, pidx, ey, eu)
-            err = _errors(Y, targets[pidx], delay).reshape(Pa, B)
+            err = _errors(Y, targets[pidx], delay, config.matching).reshape(Pa, B)
             rewards = torch.from_numpy(-err)
 
             sel = torch.from_numpy(idx)
