@@ -110,6 +110,6 @@ def degenerate_runs(plant, Y, U=None, X=None, *, tail=0.5, noise_factor=3.0,
 def _at_bound(V, lo, hi, rtol):
     """Steps ``(N, T')`` at which some channel of ``V (N, T', m)`` is at or beyond a bound."""
     # An infinite bound is never reached.
-    lo_t = np.where(np.isfinite(lo), lo + rtol * np.maximum(1.0, np.abs(lo)), -np.inf)
-    hi_t = np.where(np.isfinite(hi), hi - rtol * np.maximum(1.0, np.abs(hi)), np.inf)
+    lo_t = lo + rtol * np.maximum(1.0, np.abs(np.where(np.isfinite(lo), lo, 0.0)))
+    hi_t = hi - rtol * np.maximum(1.0, np.abs(np.where(np.isfinite(hi), hi, 0.0)))
     return ((V <= lo_t) | (V >= hi_t)).any(axis=-1)
