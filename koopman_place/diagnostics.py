@@ -10,7 +10,7 @@ import numpy as np
 
 from ._validation import as_float_array
 
-__all__ = ["degenerate_runs", "DegenerateRuns"]
+__all__ = ["DegenerateRuns", "degenerate_runs"]
 
 
 class DegenerateRuns(typing.NamedTuple):
@@ -85,7 +85,7 @@ def degenerate_runs(plant, Y, U=None, X=None, *, tail=0.5, noise_factor=3.0,
         raise ValueError(f"noise_factor must be finite and >= 0, got {noise_factor!r}")
     if not 0 <= saturated_fraction < 1:
         raise ValueError(f"saturated_fraction must be in [0, 1), got {saturated_fraction!r}")
-    start = T - max(2, int(round(tail * T)))
+    start = T - max(2, round(tail * T))
     std = Y[:, start:].std(axis=1)
     constant = (std <= noise_factor * plant.noise_std).all(axis=1)
 
