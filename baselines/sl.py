@@ -26,7 +26,8 @@ def design_sl(plant, jobs, options, *, cache=None):
     """
     t0 = time.perf_counter()
     D = plant.n_outputs
-    designs = [complete_pole_set(target, D, options.extra_poles) for target, _ in jobs]
+    designs = [complete_pole_set(target, D, options.extra_poles, label="method 'sl'")
+               for target, _ in jobs]
     fits = {}
     for seed in sorted({s for _, s in jobs}):
         Y, U = identification_data(plant, [seed], options.n_sequences, options.T,

@@ -5,7 +5,7 @@ import numbers
 import numpy as np
 import torch
 
-from . import persistence
+from . import export, persistence
 from .acker import acker_np
 from .dmd import eigenvalue_error, hankel_dmd_eigvals
 from .engine import closed_loop_runs, evaluate_policies
@@ -196,6 +196,25 @@ class PolePlacementController:
         Y, _, _ = self.simulate(n_runs, T=T, seed=seed)
         return hankel_dmd_eigvals(Y, delay=self.options.delay, rank=self.K)
 
+    # ------------------------------------------------------------ deploy
+    def to_casadi(self, name="controller"):
+        """The control law as a ``casadi.Function`` ``y (D,) -> u (J,)``, clipping included.
+
+        Equal to ``ctrl(y)`` to rounding; see :func:`koopman_place.export.to_casadi`.
+        """
+        return export.to_casadi(self, name)
+
+    def export_c(self, directory, name="controller"):
+        """Write ``<name>.c`` and ``<name>.h`` (libm only) with ``int <name>_control(const double *y, double *u)``.
+
+        See :func:`koopman_place.export.export_c`. Returns the two paths.
+        """
+        return export.export_c(self, directory, name)
+
+    def export_onnx(self, path):
+        """Write the control law as a float64 ONNX model (the ``export`` extra); see :func:`koopman_place.export.export_onnx`."""
+        return export.export_onnx(self, path)
+
     # -------------------------------------------------------- persistence
     def save(self, path):
         """Save to an ``.npz`` file; :func:`load_controller` restores it exactly.
@@ -308,6 +327,8 @@ def load_controller(path, plant=None):
         opts["extra_poles"] = [complex(a, b) for a, b in opts["extra_poles"]]
     for key in ("rl_hidden", "loss_weights"):
         opts[key] = tuple(opts[key])
+    if isinstance(opts.get("operating_point"), list):
+        opts["operating_point"] = tuple(np.asarray(v) for v in opts["operating_point"])
     return PolePlacementController(state["plant"], state["method"], state["poles"],
                                    policy_from_state(state["policy"]), model=state["model"],
                                    decoder=state["decoder"], history=state["history"],

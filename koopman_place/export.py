@@ -27,6 +27,7 @@ import casadi as ca
 import numpy as np
 import torch
 
+from ._files import write_atomic
 from .nn import flatten_layers, mlp_casadi
 
 __all__ = ["C_KEYWORDS", "ONNX_OPSET", "export_c", "export_onnx", "save_casadi", "to_casadi"]
@@ -110,31 +111,6 @@ def _check_path(path, argument="path"):
         raise ValueError(f"{argument} {path!r}: the folder {folder!r} does not exist")
     if os.path.isdir(path):
         raise ValueError(f"{argument} {path!r} is a folder; give a file name")
-    return path
-
-
-def _temp_in(folder, argument, target):
-    try:
-        return tempfile.mkstemp(prefix=f".{os.path.basename(target)}.", suffix=".tmp", dir=folder)
-    except OSError as exc:
-        raise OSError(exc.errno, f"{argument}: cannot write in {folder!r}: {exc.strerror}") from exc
-
-
-def _write_atomic(path, data, argument="path"):
-    """Write bytes to `path` through a temp file in the same folder and :func:`os.replace`."""
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = _temp_in(folder, argument, path)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path
 
 
@@ -248,18 +224,14 @@ def save_casadi(ctrl, path, name="controller"):
     """
     path = _check_path(path)
     f = to_casadi(ctrl, name)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = _temp_in(folder, "path", path)
-    os.close(fd)
-    try:
+    # Function.save writes only to a file name: save into a scratch folder, then
+    # move the bytes into place atomically.
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = os.path.join(scratch, "function.casadi")
         f.save(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+        with open(tmp, "rb") as fh:
+            data = fh.read()
+    return write_atomic(path, data)
 
 
 # --------------------------------------------------------------------- C
@@ -463,8 +435,8 @@ def export_c(ctrl, directory, name="controller"):
     _no_machine_details(generated, "CasADi code")
     c_path = os.path.join(directory, f"{name}.c")
     h_path = os.path.join(directory, f"{name}.h")
-    _write_atomic(h_path, header.encode(), "directory")
-    _write_atomic(c_path, source.encode(), "directory")
+    write_atomic(h_path, header.encode(), argument="directory")
+    write_atomic(c_path, source.encode(), argument="directory")
     return c_path, h_path
 
 
@@ -562,4 +534,4 @@ def export_onnx(ctrl, path):
             "D": str(D), "J": str(J)}
     helper.set_model_props(model, meta)
     onnx.checker.check_model(model)
-    return _write_atomic(path, model.SerializeToString())
+    return write_atomic(path, model.SerializeToString())

@@ -2,6 +2,8 @@
 
 import dataclasses
 
+import numpy as np
+
 from .engine import TrainConfig
 from .identification import AutoencoderConfig
 
@@ -58,6 +60,9 @@ class DesignOptions:
         SL only: poles added to the target set when the measurement has more
         dimensions than there are targets. None: a real pole at 0.5 max|lambda|
         for each missing one (decision D6 of the README).
+    operating_point : None, str or (array_like, array_like)
+        Linearisation design only: ``(x_e, u_e)``, a rule (``"auto"``,
+        ``"origin"``, ``"natural"``), or None for decision D9 of the README.
     data_integrator : {"fast", "cvodes"}
         Integrator of the SL / SN identification data: the compiled RK4 path
         (our choice, decision D11) or the CVODES reference.
@@ -88,6 +93,7 @@ class DesignOptions:
     horizon: int = 4
     loss_weights: tuple = (1.0, 1.0, 1.0)
     extra_poles: object = None
+    operating_point: object = None
     data_integrator: str = "fast"
     progress: bool = False
     callback: object = None
@@ -118,4 +124,7 @@ class DesignOptions:
         d["callback"] = None
         if d["extra_poles"] is not None:
             d["extra_poles"] = [[complex(p).real, complex(p).imag] for p in d["extra_poles"]]
+        op = d["operating_point"]
+        if op is not None and not isinstance(op, str):
+            d["operating_point"] = [np.asarray(v, dtype=float).ravel().tolist() for v in op]
         return d

@@ -15,36 +15,20 @@ builds the controller from what it reads.
 import io
 import json
 import os
-import tempfile
 import zipfile
 
 import casadi as ca
 import numpy as np
 
-__all__ = ["FORMAT_VERSION", "save_controller_state", "load_controller_state", "plant_spec",
-           "plant_from_spec", "write_atomic_bytes"]
+from ._files import write_atomic
 
-#: Version of the file layout; files of another version are refused with a clear error.
+__all__ = ["FORMAT_VERSION", "READABLE_FORMATS", "save_controller_state", "load_controller_state", "plant_spec",
+           "plant_from_spec"]
+
+#: Version of the file layout written; files of a version not in READABLE_FORMATS are refused.
 FORMAT_VERSION = 2
-
-
-def write_atomic_bytes(path, data):
-    """Write `data` (bytes) to `path` atomically: a temporary file in the same folder, then a rename."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder):
-        raise ValueError(f"path {path!r}: the folder {folder!r} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=".tmp.", suffix=".part", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+#: Format 1 stored a paper plant by name, variant and parameters only.
+READABLE_FORMATS = (1, 2)
 
 
 def _jsonable(obj):
@@ -121,6 +105,15 @@ def plant_from_spec(spec):
     return plant
 
 
+def _plant_from_format_1(spec, path):
+    import systems
+    if "variant" not in spec or spec["name"] not in systems.SYSTEMS:
+        raise ValueError(f"{os.fspath(path)!r} (format 1) was designed for the user-defined system "
+                         f"{spec['name']!r}, which that format does not store: pass plant= to load it")
+    return systems.SYSTEMS[spec["name"]](spec["variant"], dt=spec["dt"],
+                                         noise_std=spec["noise_std"], **spec["parameters"])
+
+
 def _check_compatible(plant, spec, path):
     from systems import ControlSystem
     if not isinstance(plant, ControlSystem):
@@ -159,7 +152,7 @@ def save_controller_state(path, state):
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    write_atomic_bytes(path, buf.getvalue())
+    write_atomic(path, buf.getvalue())
 
 
 def load_controller_state(path, plant=None):
@@ -186,15 +179,17 @@ def load_controller_state(path, plant=None):
                          f"another kind): {type(exc).__name__}: {exc}") from None
     if not isinstance(meta, dict) or "format" not in meta:
         raise ValueError(f"{name!r} is not a controller file: it has no format version")
-    if meta["format"] != FORMAT_VERSION:
+    if meta["format"] not in READABLE_FORMATS:
         raise ValueError(f"{name!r} has controller format {meta['format']!r}, but this version of "
-                         f"koopman_place reads format {FORMAT_VERSION}; re-save it with the "
+                         f"koopman_place reads formats {READABLE_FORMATS}; load it with the "
                          f"version that wrote it")
     try:
         spec = meta["plant"]
-        if plant is None:
+        if plant is None and meta["format"] == 1:
+            plant = _plant_from_format_1(spec, name)
+        elif plant is None:
             plant = plant_from_spec(spec)
-        else:
+        elif meta["format"] > 1:
             _check_compatible(plant, spec, name)
         policy = dict(meta["policy"])
         policy["params"] = {k[len("policy/"):]: v for k, v in arrays.items()

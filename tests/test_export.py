@@ -19,7 +19,7 @@ import torch
 import systems
 from koopman_place import design_pole_placement, export, load_controller
 from koopman_place.cli import main
-from koopman_place.design import PolePlacementController
+from koopman_place.controller import PolePlacementController
 from koopman_place.nn import mlp_init
 from koopman_place.policies import MLPPolicy
 

@@ -58,10 +58,10 @@ def test_eval_seed_pairs_methods_and_targets():
 
 def test_units_group_methods_and_put_the_largest_first():
     runs = plan_runs("quick")
-    assert len(runs) == 4 * 6 * 4 * 5
+    assert len(runs) == 4 * 6 * 5 * 5
     units = plan_units(runs, seeds_per_unit=5)
     assert len(units) == 4 * 3
-    assert sorted({u.methods for u in units}) == [("rl",), ("sl",), ("sn", "koopman")]
+    assert sorted({u.methods for u in units}) == [("rl",), ("sl", "linearize"), ("sn", "koopman")]
     costs = [u.cost for u in units]
     assert costs == sorted(costs, reverse=True)
     assert units[0].system == "rossler"

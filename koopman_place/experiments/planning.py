@@ -156,7 +156,8 @@ def _run_costs(system, options):
     data = 0.35 * (o.n_sequences / 50) * (o.T / 200)
     fit = 0.8 * (o.n_sequences / 50) * (o.pretrain_epochs / 100) * (o.T / 200)
     pg = (o.max_epochs / 1000) * (o.T / 200) * _SYSTEM_COST.get(system, 1.0)
-    return {"sl": data, "sn": data + fit, "koopman": 1.6 * pg, "rl": 2.2 * pg}
+    costs = {"sl": data, "linearize": 0.05, "sn": data + fit, "koopman": 1.6 * pg, "rl": 2.2 * pg}
+    return costs
 
 
 def plan_units(runs, seeds_per_unit=5):
@@ -171,7 +172,7 @@ def plan_units(runs, seeds_per_unit=5):
     units = []
     by_key = {}
     for r in runs:
-        group = next(g for g in METHOD_GROUPS if r.method in g)
+        group = next((g for g in METHOD_GROUPS if r.method in g), (r.method,))
         by_key.setdefault((r.system, group), []).append(r)
     for (system, group), group_runs in by_key.items():
         options = group_runs[0].config["options"]
@@ -183,7 +184,7 @@ def plan_units(runs, seeds_per_unit=5):
             opts = _design_kwargs(options)
             cost = _run_costs(system, opts)
             units.append(Unit(system, methods, chunk, unit_runs, opts,
-                              sum(cost[r.method] for r in unit_runs)))
+                              sum(cost.get(r.method, 1.0) for r in unit_runs)))
     units.sort(key=lambda u: -u.cost)
     return units
 

@@ -12,7 +12,7 @@ __all__ = ['EVAL_SEED_OFFSET', 'METHOD_GROUPS', 'PROFILES', 'Profile', 'TARGETS'
 TARGETS = ((1.0, 0.0), (1.0, 0.1), (1.0, 0.2), (1.0, 0.3), (0.96, 0.2), (0.92, 0.2))
 
 #: Methods run together in one unit, in this order (koopman reuses the SN fits of sn).
-METHOD_GROUPS = (("sl",), ("sn", "koopman"), ("rl",))
+METHOD_GROUPS = (("sl", "linearize"), ("sn", "koopman"), ("rl",))
 
 #: Evaluation seed of experiment ``s``: ``EVAL_SEED_OFFSET + s``, for every method and target.
 EVAL_SEED_OFFSET = 10_000

@@ -75,7 +75,7 @@ class _Progress:
         self.cost = {}
         for u in units:
             c = _run_costs(u.system, u.options)
-            self.cost.update({r.run_id: c[r.method] for r in u.runs})
+            self.cost.update({r.run_id: c.get(r.method, 1.0) for r in u.runs})
         self.total_cost = sum(self.cost.values())
         self.done_cost = 0.0
         self.pending = set(self.cost)

@@ -4,13 +4,13 @@ import hashlib
 import json
 import os
 import socket
-import tempfile
 import time
 import warnings
 
 import numpy as np
 
 
+from .._files import write_atomic as _write_atomic
 from .profiles import _CONTROLLERS, _MANIFEST, _RUNS, _TMP_PREFIX, _TMP_SUFFIX
 
 __all__ = ['clean_stale_temp_files', 'read_manifest', 'read_records', 'write_atomic']
@@ -20,44 +20,14 @@ def _host_tag():
     return hashlib.sha1(socket.gethostname().encode()).hexdigest()[:8]
 
 
-def _fsync_dir(folder):
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def write_atomic(path, data):
-    """Write `data` (bytes or str) to `path` atomically and durably.
+    """Write `data` (bytes or str) to `path` atomically and durably (:func:`koopman_place._files.write_atomic`).
 
-    A temporary file in the same folder is written, fsynced and renamed over
-    `path` (:func:`os.replace`), then the folder is fsynced: a reader sees
-    the old file or the complete new one, never a part.
+    The temporary file is named after this process and host, so that
+    :func:`clean_stale_temp_files` can tell a dead writer's leftovers.
     """
-    if isinstance(data, str):
-        data = data.encode()
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=f"{_TMP_PREFIX}{os.getpid()}.{_host_tag()}.",
-                               suffix=_TMP_SUFFIX, dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.remove(tmp)
-        except OSError:
-            pass
-        raise
-    _fsync_dir(folder)
+    _write_atomic(path, data, prefix=f"{_TMP_PREFIX}{os.getpid()}.{_host_tag()}.",
+                  suffix=_TMP_SUFFIX)
 
 
 def _pid_alive(pid):
