@@ -1,5 +1,6 @@
 """The controller every design method returns: control law, closed-loop checks, linear views, persistence."""
 
+import dataclasses
 import numbers
 
 import numpy as np
@@ -325,8 +326,12 @@ def load_controller(path, plant=None):
     opts = dict(state["options"])
     if opts.get("extra_poles") is not None:
         opts["extra_poles"] = [complex(a, b) for a, b in opts["extra_poles"]]
-    for key in ("rl_hidden", "loss_weights"):
-        opts[key] = tuple(opts[key])
+    for key in ("rl_hidden", "loss_weights", "init_bandwidths"):
+        if key in opts:
+            opts[key] = tuple(opts[key])
+    # Options added after a file was written take their defaults.
+    known = {f.name for f in dataclasses.fields(DesignOptions)}
+    opts = {k: v for k, v in opts.items() if k in known}
     if isinstance(opts.get("operating_point"), list):
         opts["operating_point"] = tuple(np.asarray(v) for v in opts["operating_point"])
     return PolePlacementController(state["plant"], state["method"], state["poles"],

@@ -8,13 +8,15 @@ plant approach the targets.
 """
 
 import time
+import warnings
 
 import numpy as np
 import torch
 
 from .controller import PolePlacementController, model_from_policy
 from .engine import train_policy_gradient
-from .identification import identify_sn
+from .identification import identification_data, identify_sn
+from .initialisation import _stack, linear_candidates, select_initialisation
 from .policies import KoopmanPolicy
 from .registry import MethodSpec, register_method
 
@@ -51,8 +53,70 @@ def decoder_of(fit):
     return [(W[0].numpy().copy(), b[0].numpy().copy()) for W, b in fit.decoder_layers]
 
 
+def identification_data_for(plant, seeds, options, cache):
+    """Identification data of each seed, made once and kept in ``cache["data"]``."""
+    data = cache.setdefault("data", {})
+    missing = [s for s in seeds if s not in data]
+    if missing:
+        Y, U = identification_data(plant, missing, options.n_sequences, options.T,
+                                   integrator=options.data_integrator)
+        for i, s in enumerate(missing):
+            data[s] = (Y[i], U[i])
+    return data
+
+
+def _sn_candidate(policy, j):
+    psi = [(W[j:j + 1].detach().clone(), b[j:j + 1].detach().clone()) for W, b in policy.psi_layers()]
+    return psi, policy.params["A"][j:j + 1].detach().clone(), policy.params["B"][j:j + 1].detach().clone()
+
+
+def initial_policy(plant, jobs, options, cache):
+    """The starting policy of every job and a per-job report of the candidates (decision D12).
+
+    ``options.init == "sn"`` is the paper's start (the SN fit); the other
+    choices also build data-driven linear starts
+    (:func:`koopman_place.initialisation.linear_candidates`) and keep, per
+    job, the one with the lowest error on the engine's validation runs.
+    """
+    sn_fits = sn_fits_for(plant, jobs, options, cache) if options.init in ("select", "sn") else {}
+    if options.init == "sn":
+        policy = koopman_policy_from_fits(jobs, sn_fits, options)
+        return policy, [{"chosen": "sn", "ranking": ["sn"], "validation": {}} for _ in jobs], []
+    data = identification_data_for(plant, sorted({s for _, s in jobs}), options, cache)
+    sn_policy = koopman_policy_from_fits(jobs, sn_fits, options) if sn_fits else None
+    candidates = []
+    for j, (target, seed) in enumerate(jobs):
+        Y, U = data[seed]
+        cands = linear_candidates(Y, U, target, seed, options)
+        if options.init == "sl":
+            cands = {k: v for k, v in cands.items() if k == "sl"}
+        elif options.init == "local":
+            cands = {k: v for k, v in cands.items() if k.startswith("local")}
+        if sn_policy is not None:
+            cands["sn"] = _sn_candidate(sn_policy, j)
+        if not cands:
+            raise ValueError(f"no initialisation of kind {options.init!r} could place the poles "
+                             f"{target} for seed {seed}")
+        candidates.append(cands)
+    policy, report = select_initialisation(plant, jobs, candidates, options)
+    return policy, report, candidates
+
+
+def _train(plant, policy, jobs, options):
+    seeds = [s for _, s in jobs]
+    return train_policy_gradient(plant, policy, policy.poles, seeds, options.train_config(),
+                                 callback=options.callback)
+
+
 def design_koopman(plant, jobs, options, *, cache):
     """Controllers of the proposed method for each ``(poles, seed)`` job, trained as one batch.
+
+    The start is chosen by validation among the SN fit and data-driven
+    linear models (``options.init``, decision D12 of the README); training is
+    the paper's REINFORCE through the Ackermann layer, keeping the best
+    validation parameters. A job whose training never improves on its start
+    is trained again from its next-best start (``options.restarts``), and
+    a warning says when the result is still no better than its start.
 
     Parameters
     ----------
@@ -60,33 +124,65 @@ def design_koopman(plant, jobs, options, *, cache):
     jobs : list of (poles, seed)
     options : koopman_place.DesignOptions
     cache : dict
-        Shared by the calls of one sweep; ``cache["sn_fits"]`` holds the SN
-        fits by seed, so that SN and this method fit once per seed.
+        Shared by the calls of one sweep: ``cache["sn_fits"]`` holds the SN
+        fits by seed and ``cache["data"]`` the identification data.
 
     Returns
     -------
     list of PolePlacementController
     """
     t0 = time.perf_counter()
-    sn_fits = sn_fits_for(plant, jobs, options, cache)
-    t_sn = time.perf_counter() - t0
-    policy = koopman_policy_from_fits(jobs, sn_fits, options)
-    seeds = [s for _, s in jobs]
-    results = train_policy_gradient(plant, policy, policy.poles, seeds, options.train_config(),
-                                    callback=options.callback)
+    policy, report, candidates = initial_policy(plant, jobs, options, cache)
+    t_init = time.perf_counter() - t0
+    results = _train(plant, policy, jobs, options)
+    final = policy
+    member = list(range(len(jobs)))
+    restarts = [0] * len(jobs)
+    for _ in range(options.restarts):
+        stuck = [j for j, r in enumerate(results) if r.best_epoch == 0
+                 and len(report[j]["ranking"]) > restarts[j] + 1]
+        if not stuck or not candidates:
+            break
+        nxt = [candidates[j][report[j]["ranking"][restarts[j] + 1]] for j in stuck]
+        psi, A, B = _stack(nxt)
+        retry = KoopmanPolicy(psi, A, B, np.stack([jobs[j][0] for j in stuck]),
+                              max_cond=options.max_cond)
+        retry_results = _train(plant, retry, [jobs[j] for j in stuck], options)
+        merged = final.select(list(range(final.n_policies)))
+        for i, j in enumerate(stuck):
+            restarts[j] += 1
+            if retry_results[i].best_validation_error < results[j].best_validation_error:
+                results[j] = retry_results[i]
+                report[j]["chosen"] = report[j]["ranking"][restarts[j]]
+                with torch.no_grad():
+                    for k in merged.params:
+                        merged.params[k][member[j]] = retry.params[k][i]
+        final = merged
     wall = time.perf_counter() - t0
+    sn_fits = cache.get("sn_fits", {})
     out = []
     for j, ((target, seed), res) in enumerate(zip(jobs, results)):
-        fit = sn_fits[seed]
+        fit = sn_fits.get(seed)
+        info = {"seed": seed, "wall_time": wall / len(jobs), "batch_wall_time": wall,
+                "init_wall_time": t_init, "stop_epoch": res.stop_epoch,
+                "stop_reason": res.stop_reason, "best_epoch": res.best_epoch,
+                "n_skipped": res.n_skipped, "best_validation_error": res.best_validation_error,
+                "init": report[j]["chosen"], "init_validation": report[j]["validation"],
+                "restarts": restarts[j]}
+        if fit is not None:
+            info["sn_best_epoch"] = int(fit.best_epoch[0])
+        if res.best_epoch == 0 and res.stop_reason != "interrupted":
+            info["flag"] = "no_progress"
+            warnings.warn(f"design for poles {np.round(target, 4)} (seed {seed}): end-to-end "
+                          f"training never improved on its start {report[j]['chosen']!r} "
+                          f"(validation error {res.best_validation_error:.4g}) after "
+                          f"{restarts[j]} restart(s); the controller is that start",
+                          UserWarning, stacklevel=3)
         out.append(PolePlacementController(
-            plant, "koopman", target, policy.select(j), model=model_from_policy(policy, j),
-            decoder=decoder_of(fit), history=res.history,
-            info={"seed": seed, "wall_time": wall / len(jobs), "batch_wall_time": wall,
-                  "sn_wall_time": t_sn, "stop_epoch": res.stop_epoch,
-                  "stop_reason": res.stop_reason, "best_epoch": res.best_epoch,
-                  "n_skipped": res.n_skipped, "best_validation_error": res.best_validation_error,
-                  "sn_best_epoch": int(fit.best_epoch[0])},
-            options=options))
+            plant, "koopman", target, final.select(member[j]),
+            model=model_from_policy(final, member[j]),
+            decoder=decoder_of(fit) if fit is not None and report[j]["chosen"] == "sn" else None,
+            history=res.history, info=info, options=options))
     return out
 
 

@@ -60,6 +60,21 @@ class DesignOptions:
         SL only: poles added to the target set when the measurement has more
         dimensions than there are targets. None: a real pole at 0.5 max|lambda|
         for each missing one (decision D6 of the README).
+    matching : {"nearest", "one-to-one"}
+        Pole matching of the eigenvalue error, in the reward, the validation
+        and :meth:`PolePlacementController.evaluate`. "nearest" is the paper's.
+    init : {"select", "sn", "local", "sl"}
+        Start of the proposed method (decision D12 of the README): "select"
+        (our default) runs the SN fit and the data-driven linear starts
+        (global least squares and local models around an operating point
+        estimated from the data) on the validation runs and keeps the best;
+        "sn" is the paper's SN pretraining alone.
+    init_bandwidths : tuple of float
+        Kernel widths (in data standard deviations) of the local linear
+        starts (our choice: (0.25, 0.5, 1.0)).
+    restarts : int
+        When training makes no progress on its start, train again from the
+        next-best start, this many times at most (our choice: 1).
     operating_point : None, str or (array_like, array_like)
         Linearisation design only: ``(x_e, u_e)``, a rule (``"auto"``,
         ``"origin"``, ``"natural"``), or None for decision D9 of the README.
@@ -93,6 +108,10 @@ class DesignOptions:
     horizon: int = 4
     loss_weights: tuple = (1.0, 1.0, 1.0)
     extra_poles: object = None
+    matching: str = "nearest"
+    init: str = "select"
+    init_bandwidths: tuple = (0.25, 0.5, 1.0)
+    restarts: int = 1
     operating_point: object = None
     data_integrator: str = "fast"
     progress: bool = False
@@ -112,7 +131,7 @@ class DesignOptions:
                            gamma=self.gamma, sigma=self.sigma, T=self.T, delay=self.delay,
                            eval_every=self.eval_every, patience=self.patience,
                            n_validation=self.n_validation, max_cond=self.max_cond,
-                           progress=self.progress)
+                           progress=self.progress, matching=self.matching)
 
     def autoencoder_config(self, K):
         return AutoencoderConfig(K=K, hidden=self.hidden, horizon=self.horizon,
