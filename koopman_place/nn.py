@@ -133,8 +133,13 @@ def flatten_layers(layers):
     return np.ascontiguousarray(torch.cat(parts, dim=1).to(torch.float64).numpy())
 
 
-def mlp_casadi(theta, sizes, y):
-    """Symbolic MLP on CasADi vector `y` with flattened parameters `theta` (see :func:`flatten_layers`)."""
+def mlp_casadi(theta, sizes, y, relu=None):
+    """Symbolic MLP on CasADi vector `y` with flattened parameters `theta` (see :func:`flatten_layers`).
+
+    `relu` replaces ``fmax(h, 0)`` (same values); the adjoint uses
+    ``if_else(h > 0, h, 0)``, whose derivative at 0 is torch's 0 rather than
+    CasADi's 0.5.
+    """
     k = 0
     h = y
     last = len(sizes) - 2
@@ -146,5 +151,5 @@ def mlp_casadi(theta, sizes, y):
         k += fan_out
         h = ca.mtimes(W, h) + b
         if i < last:
-            h = ca.fmax(h, 0)
+            h = ca.fmax(h, 0) if relu is None else relu(h)
     return h
