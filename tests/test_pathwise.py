@@ -1,0 +1,302 @@
+"""Pathwise gradients: compiled adjoint vs finite differences and torch autograd, the
+differentiable DMD loss vs the reference functions, and the pathwise trainer."""
+
+import itertools
+
+import casadi as ca
+import numpy as np
+import pytest
+import torch
+
+import systems
+from koopman_place.dmd import eigenvalue_error, hankel_dmd_eigvals
+from koopman_place.dmd_loss import eigenvalue_loss
+from koopman_place.nn import flatten_layers, mlp_init
+from koopman_place.pathwise import (AdjointSimulator, adjoint_simulator, closed_loop_torch,
+                                    flatten_layers_torch)
+from koopman_place.pathwise_train import PathwiseConfig, koopman_policy_from_sl, train_pathwise
+
+
+def pendulum():
+    """Damped pendulum around its upright equilibrium (a non-zero state), torque input."""
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u", 1)
+    rhs = ca.vertcat(x[1], -9.81 * ca.sin(x[0]) - 0.2 * x[1] + u[0])
+    return systems.ControlSystem(x, u, rhs, output=ca.vertcat(x[0] - np.pi, x[1]), dt=0.05,
+                                 state_bounds=((-10, -20), (10, 20)), input_bounds=(-3, 3),
+                                 initial_state=((np.pi - 0.5, -0.5), (np.pi + 0.5, 0.5)),
+                                 noise_std=1e-3, name="pendulum", rk4_substeps=4)
+
+
+PLANTS = {"vanderpol": systems.vanderpol, "fitzhugh_nagumo": systems.fitzhugh_nagumo,
+          "duffing": systems.duffing, "rossler": systems.rossler, "pendulum": pendulum}
+
+
+def _setup(plant, T=40, N=3, P=2, gain=2.0, seed=0):
+    sizes = (plant.n_outputs, 6, plant.n_inputs)
+    theta = gain * flatten_layers(mlp_init(sizes, seeds=list(range(seed, seed + P))))
+    rng = np.random.default_rng(seed)
+    x0 = plant.sample_initial_states(N, rng)
+    ey = plant.measurement_noise(rng, N, T)
+    pidx = np.arange(N) % P
+    wY = rng.standard_normal((N, T, plant.n_outputs))
+    wU = rng.standard_normal((N, T - 1, plant.n_inputs))
+    return sizes, theta, x0, ey, pidx, wY, wU, rng
+
+
+@pytest.mark.parametrize("name", list(PLANTS))
+def test_adjoint_matches_central_differences(name):
+    plant = PLANTS[name]()
+    sizes, theta, x0, ey, pidx, wY, wU, rng = _setup(plant)
+    sim = AdjointSimulator(plant, sizes)
+    T = wY.shape[1]
+
+    def L(th, x=x0):
+        Y, U, _ = sim.forward(x, th, T, pidx, ey)
+        return (wY * Y).sum() + (wU * U).sum()
+
+    Y, U, X = sim.forward(x0, theta, T, pidx, ey)
+    ref_Y, ref_U, _ = sim.fast.closed_loop(x0, theta, T, pidx, ey)
+    np.testing.assert_array_equal(Y, ref_Y)
+    gth, gx0 = sim.backward(X, theta, wY, wU, pidx, ey)
+    h = 1e-6
+    for _ in range(2):
+        v = rng.standard_normal(theta.shape)
+        fd = (L(theta + h * v) - L(theta - h * v)) / (2 * h)
+        assert abs(fd - (gth * v).sum()) <= 1e-6 * abs(fd)
+    v = rng.standard_normal(x0.shape)
+    fd = (L(theta, x0 + h * v) - L(theta, x0 - h * v)) / (2 * h)
+    assert abs(fd - (gx0 * v).sum()) <= 1e-6 * abs(fd)
+
+
+def test_adjoint_through_input_saturation():
+    plant = systems.vanderpol()
+    sizes, theta, x0, ey, pidx, wY, wU, rng = _setup(plant, gain=6.0, seed=3)
+    sim = AdjointSimulator(plant, sizes)
+    T = wY.shape[1]
+    Y, U, X = sim.forward(x0, theta, T, pidx, ey)
+    assert (np.abs(U) > 5).mean() > 0.05   # the clamp is active on part of the run
+    gth, _ = sim.backward(X, theta, wY, None, pidx, ey)
+    v = rng.standard_normal(theta.shape)
+    h = 1e-6
+    L = lambda th: (wY * sim.forward(x0, th, T, pidx, ey)[0]).sum()
+    fd = (L(theta + h * v) - L(theta - h * v)) / (2 * h)
+    assert abs(fd - (gth * v).sum()) <= 1e-6 * abs(fd)
+
+
+def test_casadi_vm_fallback_gives_the_same_gradient(monkeypatch):
+    plant = systems.duffing()
+    sizes, theta, x0, ey, pidx, wY, wU, _ = _setup(plant)
+    compiled = AdjointSimulator(plant, sizes)
+    monkeypatch.setenv("KOOPMAN_PLACE_NO_COMPILE", "1")
+    vm_plant = systems.duffing()
+    vm = AdjointSimulator(vm_plant, sizes)
+    assert vm.backend == "casadi-vm"
+    Y, U, X = compiled.forward(x0, theta, wY.shape[1], pidx, ey)
+    g1, x1 = compiled.backward(X, theta, wY, wU, pidx, ey)
+    g2, x2 = vm.backward(X, theta, wY, wU, pidx, ey)
+    np.testing.assert_allclose(g2, g1, rtol=1e-11, atol=1e-11 * np.abs(g1).max())
+    np.testing.assert_allclose(x2, x1, rtol=1e-11, atol=1e-11 * np.abs(x1).max())
+
+
+def _torch_vanderpol_loop(layers, x0, ey, T, dt=0.1, substeps=14):
+    """Independent reference: RK4 closed loop of Van der Pol in torch, clamps as in the plant."""
+    def f(x, u):
+        return torch.stack([x[:, 1], x[:, 1] * (1 - x[:, 0] ** 2) - x[:, 0] + u[:, 0]], 1)
+    x = torch.as_tensor(x0)
+    ys, us = [], []
+    h = dt / substeps
+    for t in range(T):
+        y = x + torch.as_tensor(ey[:, t])
+        ys.append(y)
+        if t == T - 1:
+            break
+        a = y
+        for i, (W, b) in enumerate(layers):
+            a = a @ W[0].T + b[0]
+            if i < len(layers) - 1:
+                a = torch.relu(a)
+        us.append(a)
+        u = a.clamp(-5, 5)
+        for _ in range(substeps):
+            k1 = f(x, u)
+            k2 = f(x + h / 2 * k1, u)
+            k3 = f(x + h / 2 * k2, u)
+            k4 = f(x + h * k3, u)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        x = x.clamp(-10, 10)
+    return torch.stack(ys, 1), torch.stack(us, 1)
+
+
+def test_matches_torch_autograd_reference():
+    plant = systems.vanderpol()
+    T, N = 60, 4
+    sizes = (2, 8, 1)
+    rng = np.random.default_rng(5)
+    x0 = plant.sample_initial_states(N, rng)
+    ey = plant.measurement_noise(rng, N, T)
+    wY = torch.from_numpy(rng.standard_normal((N, T, 2)))
+    wU = torch.from_numpy(rng.standard_normal((N, T - 1, 1)))
+    grads = []
+    outs = []
+    for which in ("adjoint", "torch"):
+        layers = mlp_init(sizes, seeds=[7])
+        if which == "adjoint":
+            Y, U = closed_loop_torch(plant, flatten_layers_torch(layers), x0, T, ey=ey,
+                                     layer_sizes=sizes)
+        else:
+            Y, U = _torch_vanderpol_loop(layers, x0, ey, T)
+        ((wY * Y).sum() + (wU * U).sum()).backward()
+        outs.append(Y.detach().numpy())
+        grads.append(np.concatenate([t.grad.reshape(-1).numpy() for l in layers for t in l]))
+    np.testing.assert_allclose(outs[0], outs[1], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(grads[0], grads[1], rtol=1e-8, atol=1e-8 * np.abs(grads[1]).max())
+
+
+def test_gradient_reaches_koopman_parameters_through_acker():
+    plant = systems.vanderpol()
+    poles = 0.96 * np.exp([0.2j, -0.2j])
+    policy = koopman_policy_from_sl(plant, poles, seed=0, n_sequences=20, T=100)
+    rng = np.random.default_rng(0)
+    T = 80
+    x0, ey = plant.sample_initial_states(3, rng), plant.measurement_noise(rng, 3, T)
+    layers, ok = policy.layers()
+    assert bool(ok.all())
+    Y, _ = closed_loop_torch(plant, flatten_layers_torch(layers), x0, T, ey=ey,
+                             layer_sizes=policy.layer_sizes)
+    err, _ = eigenvalue_loss(Y, poles)
+    err.mean().backward()
+    for name in ("A", "B", "psi.0.weight", "psi.1.weight"):
+        g = policy.params[name].grad
+        assert g is not None and torch.isfinite(g).all() and g.abs().max() > 0
+
+    # Finite differences of the whole chain in A.
+    base = {k: v.detach().clone() for k, v in policy.params.items()}
+    V = torch.from_numpy(rng.standard_normal(base["A"].shape))
+
+    def loss_at(A):
+        policy.load_params({"A": A})
+        with torch.no_grad():
+            th = flatten_layers(policy.layers()[0])
+            Yv, _, _ = adjoint_simulator(plant, policy.layer_sizes).forward(x0, th, T, None, ey)
+        return float(eigenvalue_loss(torch.from_numpy(Yv), poles)[0].mean())
+    h = 1e-6
+    fd = (loss_at(base["A"] + h * V) - loss_at(base["A"] - h * V)) / (2 * h)
+    an = float((policy.params["A"].grad * V).sum())
+    assert abs(fd - an) <= 1e-5 * abs(fd)
+
+
+# --------------------------------------------------------------------- DMD loss
+def _runs(seed=0, n=4, T=120):
+    rng = np.random.default_rng(seed)
+    z = (0.95 * np.exp(0.3j)) ** np.arange(T)
+    base = np.stack([z.real, z.imag], -1)
+    w = (0.7 * np.exp(0.9j)) ** np.arange(T)
+    base = base + 0.5 * np.stack([w.imag, w.real], -1)
+    return base[None] + 0.05 * rng.standard_normal((n, T, 2))
+
+
+TARGETS = {1: np.array([0.9]), 2: 0.9 * np.exp([0.2j, -0.2j]),
+           3: np.r_[0.9 * np.exp([0.2j, -0.2j]), 0.5]}
+
+
+@pytest.mark.parametrize("K", [1, 2, 3])
+def test_loss_values_match_reference(K):
+    Y = _runs()
+    lam = hankel_dmd_eigvals(Y, delay=5, rank=K)
+    err, ok = eigenvalue_loss(torch.from_numpy(Y), TARGETS[K], 5, "nearest")
+    np.testing.assert_allclose(err.numpy(), eigenvalue_error(TARGETS[K], lam), rtol=0, atol=1e-10)
+    err1, _ = eigenvalue_loss(torch.from_numpy(Y), TARGETS[K], 5, "one-to-one")
+    brute = [min(np.mean(np.abs(TARGETS[K] - l[list(p)])) for p in itertools.permutations(range(K)))
+             for l in lam]
+    np.testing.assert_allclose(err1.numpy(), brute, rtol=0, atol=1e-10)
+    assert bool(ok.all())
+
+
+@pytest.mark.parametrize("K,matching", [(1, "nearest"), (2, "nearest"), (2, "one-to-one"),
+                                        (3, "nearest"), (3, "one-to-one")])
+def test_loss_gradient_matches_finite_differences(K, matching):
+    Y0 = _runs(seed=1, n=3)
+    Y = torch.from_numpy(Y0.copy()).requires_grad_(True)
+    err, ok = eigenvalue_loss(Y, TARGETS[K], 5, matching)
+    err.sum().backward()
+    rng = np.random.default_rng(2)
+    f = lambda y: float(eigenvalue_loss(torch.from_numpy(y), TARGETS[K], 5, matching)[0].sum())
+    for _ in range(2):
+        V = rng.standard_normal(Y0.shape)
+        h = 1e-6
+        fd = (f(Y0 + h * V) - f(Y0 - h * V)) / (2 * h)
+        assert abs(fd - float((Y.grad * torch.from_numpy(V)).sum())) <= 1e-5 * abs(fd)
+
+
+@pytest.mark.parametrize("matching", ["nearest", "one-to-one"])
+@pytest.mark.parametrize("targets", [TARGETS[2], np.array([1.0, 1.0])])
+def test_degenerate_runs_give_finite_gradients(matching, targets):
+    T = 100
+    Y0 = _runs(n=6, T=T)
+    Y0[1] = 1.0                                   # constant run (rank 1)
+    Y0[2] = 0.0                                   # all zero
+    Y0[3, :, 0] = Y0[3, :, 1] = 0.9 ** np.arange(T)   # rank 1, masked singular value
+    x = np.array([1.0, 1.0])
+    J = np.array([[0.9, 1.0], [0.0, 0.9]])        # repeated DMD eigenvalue 0.9
+    for t in range(T):
+        Y0[4, t] = x
+        x = J @ x
+    Y0[5] = 1e-300 * Y0[0]                        # tiny scale
+    Y = torch.from_numpy(Y0).requires_grad_(True)
+    err, ok = eigenvalue_loss(Y, targets, 5, matching)
+    ref = eigenvalue_error(targets, hankel_dmd_eigvals(Y0, 5, 2))
+    if matching == "nearest":
+        np.testing.assert_allclose(err.detach().numpy(), ref, rtol=0, atol=1e-10)
+    err.sum().backward()
+    assert torch.isfinite(err).all() and torch.isfinite(Y.grad).all()
+    assert bool(ok[0]) and not ok[1] and not ok[2] and not ok[3]
+    assert float(Y.grad[1:4].abs().max()) == 0.0
+
+
+# ---------------------------------------------------------------------- trainer
+def _small_config(**kw):
+    return PathwiseConfig(**{**dict(max_steps=6, T=80, batch_size=3, n_validation=4,
+                                    eval_every=2), **kw})
+
+
+def test_train_pathwise_is_deterministic_and_independent_of_batch_mates():
+    plant = systems.vanderpol()
+    poles = 0.96 * np.exp([0.2j, -0.2j])
+    make = lambda: koopman_policy_from_sl(plant, poles, seed=0, n_sequences=20, T=100)
+    p1 = make()
+    r1 = train_pathwise(plant, p1, poles, [3], _small_config())[0]
+    p2 = make()
+    r2 = train_pathwise(plant, p2, poles, [3], _small_config())[0]
+    for k in r1.params:
+        np.testing.assert_array_equal(r1.params[k], r2.params[k])
+    both = make()
+    state = both.state_dict()
+    state["params"] = {k: np.concatenate([v, v]) for k, v in state["params"].items()}
+    state["poles"] = np.concatenate([state["poles"]] * 2)
+    from koopman_place.policies import policy_from_state
+    pair = policy_from_state(state)
+    rs = train_pathwise(plant, pair, poles, [7, 3], _small_config())
+    for k in r1.params:
+        np.testing.assert_allclose(rs[1].params[k], r1.params[k], rtol=1e-10, atol=1e-12)
+    assert r1.history["mean_reward"].shape == (r1.stop_epoch,)
+    assert r1.best_validation_error <= r1.history["validation_error"][0]
+
+
+def test_train_pathwise_improves_van_der_pol():
+    plant = systems.vanderpol()
+    poles = 0.96 * np.exp([0.2j, -0.2j])
+    policy = koopman_policy_from_sl(plant, poles, seed=0)
+    r = train_pathwise(plant, policy, poles, [0], _small_config(max_steps=10, T=200,
+                                                                batch_size=10, n_validation=10))[0]
+    assert r.n_skipped == 0
+    assert r.best_validation_error < 0.5 * r.history["validation_error"][0]
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="matching"):
+        PathwiseConfig(matching="best")
+    with pytest.raises(TypeError, match="max_steps"):
+        PathwiseConfig(max_steps=1.5)
+    with pytest.raises(ValueError, match="lr"):
+        PathwiseConfig(lr=-1.0)
