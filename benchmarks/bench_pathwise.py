@@ -28,15 +28,13 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-import systems  # noqa: E402
-from koopman_place.dmd_loss import eigenvalue_loss  # noqa: E402
-from koopman_place.engine import evaluate_policies  # noqa: E402
-from koopman_place.optim import BatchedAdam  # noqa: E402
-from koopman_place.pathwise import (adjoint_simulator, closed_loop_torch,  # noqa: E402
-                                    flatten_layers_torch)
-from koopman_place.pathwise_train import (PathwiseConfig, koopman_policy_from_sl,  # noqa: E402
-                                          train_pathwise)
-from koopman_place.policies import KoopmanPolicy  # noqa: E402
+import systems
+from koopman_place.dmd_loss import eigenvalue_loss
+from koopman_place.engine import evaluate_policies
+from koopman_place.optim import BatchedAdam
+from koopman_place.pathwise import adjoint_simulator, closed_loop_torch, flatten_layers_torch
+from koopman_place.pathwise_train import PathwiseConfig, koopman_policy_from_sl, train_pathwise
+from koopman_place.policies import KoopmanPolicy
 
 POLES = 0.96 * np.exp(np.array([0.2j, -0.2j]))
 

@@ -28,8 +28,13 @@ from . import _compiled
 from .nn import mlp_casadi
 from .simulator import fast_simulator
 
-__all__ = ["flatten_layers_torch", "AdjointSimulator", "adjoint_simulator",
-           "ClosedLoopFunction", "closed_loop_torch"]
+__all__ = [
+    "AdjointSimulator",
+    "ClosedLoopFunction",
+    "adjoint_simulator",
+    "closed_loop_torch",
+    "flatten_layers_torch",
+]
 
 _DRIVER = r"""
 #include <stdlib.h>

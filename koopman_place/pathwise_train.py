@@ -24,7 +24,7 @@ from .engine import TrainResult, _draw, _errors, run_rngs
 from .optim import BatchedAdam
 from .pathwise import adjoint_simulator, closed_loop_torch, flatten_layers_torch
 
-__all__ = ["PathwiseConfig", "train_pathwise", "koopman_policy_from_sl"]
+__all__ = ["PathwiseConfig", "koopman_policy_from_sl", "train_pathwise"]
 
 
 @dataclasses.dataclass

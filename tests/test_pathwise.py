@@ -12,8 +12,12 @@ import systems
 from koopman_place.dmd import eigenvalue_error, hankel_dmd_eigvals
 from koopman_place.dmd_loss import eigenvalue_loss
 from koopman_place.nn import flatten_layers, mlp_init
-from koopman_place.pathwise import (AdjointSimulator, adjoint_simulator, closed_loop_torch,
-                                    flatten_layers_torch)
+from koopman_place.pathwise import (
+    AdjointSimulator,
+    adjoint_simulator,
+    closed_loop_torch,
+    flatten_layers_torch,
+)
 from koopman_place.pathwise_train import PathwiseConfig, koopman_policy_from_sl, train_pathwise
 
 
@@ -300,3 +304,18 @@ def test_config_validation():
         PathwiseConfig(max_steps=1.5)
     with pytest.raises(ValueError, match="lr"):
         PathwiseConfig(lr=-1.0)
+
+
+def test_one_to_one_beyond_enumeration_uses_optimal_assignment():
+    rng = np.random.default_rng(4)
+    T = 150
+    Y0 = rng.standard_normal((2, T, 2)).cumsum(1) * 0.1 + rng.standard_normal((2, T, 2))
+    targets = np.r_[0.9 * np.exp([0.2j, -0.2j]), 0.5, 0.3 * np.exp([1j, -1j]), -0.4, 0.1]
+    lam = hankel_dmd_eigvals(Y0, 5, 7)
+    Y = torch.from_numpy(Y0).requires_grad_(True)
+    err, ok = eigenvalue_loss(Y, targets, 5, "one-to-one")
+    brute = [min(np.mean(np.abs(targets - l[list(p)])) for p in itertools.permutations(range(7)))
+             for l in lam]
+    np.testing.assert_allclose(err.detach().numpy(), brute, rtol=0, atol=1e-10)
+    err.sum().backward()
+    assert torch.isfinite(Y.grad).all()
