@@ -28,7 +28,7 @@ __all__ = ["eigenvalue_loss", "hankel_dmd_eigvals_diff"]
 #: Relative gap (to s_1^2) below which a run's subspace is treated as not separated.
 GAP_TOL = 1e-10
 #: Relative eigenvalue separation below which a run's DMD eigenvalues count as repeated.
-SEP_TOL = 1e-8
+SEP_TOL = 1e-6
 
 
 class _TopEigh(torch.autograd.Function):

@@ -254,8 +254,8 @@ def test_degenerate_runs_give_finite_gradients(matching, targets):
         np.testing.assert_allclose(err.detach().numpy(), ref, rtol=0, atol=1e-10)
     err.sum().backward()
     assert torch.isfinite(err).all() and torch.isfinite(Y.grad).all()
-    assert bool(ok[0]) and not ok[1] and not ok[2] and not ok[3]
-    assert float(Y.grad[1:4].abs().max()) == 0.0
+    assert bool(ok[0]) and not ok[1:5].any()
+    assert float(Y.grad[1:5].abs().max()) == 0.0
 
 
 # ---------------------------------------------------------------------- trainer
