@@ -4,6 +4,7 @@ Run from the repository root::
 
     python benchmarks/bench_pathwise.py          # SL start
     python benchmarks/bench_pathwise.py --sn     # also from an SN-pretrained policy
+    python benchmarks/bench_pathwise.py --sn --lr 1e-3 3e-3
 
 1. The compiled adjoint (backward pass of 10 closed-loop runs of 200 steps,
    K = 2 Koopman policy on Van der Pol) against the compiled forward pass
@@ -79,13 +80,13 @@ def bench_adjoint(repeats=30):
           f"{t_step / t_fwd:5.2f}")
 
 
-def _design(label, plant, policy):
+def _design(label, plant, policy, lr):
     before = evaluate_policies(plant, policy, POLES, n_runs=50, seed=10000).mean()
     t = time.perf_counter()
-    r = train_pathwise(plant, policy, POLES, [0], PathwiseConfig())[0]
+    r = train_pathwise(plant, policy, POLES, [0], PathwiseConfig(lr=lr))[0]
     wall = time.perf_counter() - t
     after = evaluate_policies(plant, policy, POLES, n_runs=50, seed=10000).mean()
-    print(f"[2] {label}: {r.stop_epoch} steps ({r.stop_reason}), best at step {r.best_epoch}, "
+    print(f"[2] {label}, lr {lr:g}: {r.stop_epoch} steps ({r.stop_reason}), best at step {r.best_epoch}, "
           f"{r.n_skipped} skipped, {wall:.2f} s total, {wall / max(r.stop_epoch, 1) * 1e3:.1f} ms/step")
     v_ep, v_err = r.history["validation_epoch"], r.history["validation_error"]
     for step in (0, 5, 10, 20, 50, 100, 150, 200):
@@ -98,17 +99,21 @@ def _design(label, plant, policy):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sn", action="store_true", help="also design from an SN-pretrained policy")
+    ap.add_argument("--lr", type=float, nargs="+", default=[PathwiseConfig.lr],
+                    help="Adam learning rates to design with (default: the PathwiseConfig default)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     bench_adjoint()
     plant = systems.vanderpol()
-    _design("SL start", plant, koopman_policy_from_sl(plant, POLES, seed=0))
+    for lr in args.lr:
+        _design("SL start", plant, koopman_policy_from_sl(plant, POLES, seed=0), lr)
     if args.sn:
         from koopman_place.design import identify_sn
         t = time.perf_counter()
         fit = identify_sn(plant, [0], 2)
         print(f"    (SN identification {time.perf_counter() - t:.1f} s)")
-        _design("SN start", plant, KoopmanPolicy(fit.psi_layers, fit.A, fit.B, POLES))
+        for lr in args.lr:
+            _design("SN start", plant, KoopmanPolicy(fit.psi_layers, fit.A, fit.B, POLES), lr)
 
 
 if __name__ == "__main__":
