@@ -20,7 +20,8 @@ from .initialisation import _stack, linear_candidates, select_initialisation
 from .policies import KoopmanPolicy
 from .registry import MethodSpec, register_method
 
-__all__ = ["design_koopman", "sn_fits_for", "koopman_policy_from_fits", "METHOD"]
+__all__ = ["design_koopman", "design_pathwise", "sn_fits_for", "koopman_policy_from_fits",
+           "initial_policy", "model_based_candidate", "METHOD", "PATHWISE"]
 
 
 def sn_fits_for(plant, jobs, options, cache):
@@ -190,3 +191,93 @@ METHOD = register_method(MethodSpec(
     "koopman", design_koopman, trains=True, single_input=True,
     summary="the paper's method: u = -acker(A, B, poles) psi(y), SN-pretrained, then "
             "end-to-end REINFORCE through the Ackermann layer"))
+
+
+# ----------------------------------------------------------- pathwise
+
+
+def model_based_candidate(plant, poles, seed, options):
+    """The textbook linearisation design as a Koopman-policy start (reads the plant's equations).
+
+    The operating point follows decision D9 of the README
+    (:meth:`systems.ControlSystem.operating_point`); the discretised
+    linearisation gives ``k`` by pole placement (extra poles as D6), written
+    as ``u = u_e - k (y - x_e)`` through
+    :func:`~koopman_place.initialisation.affine_koopman_parameters`. Only
+    for plants measured through the identity (``y = x``); None otherwise or
+    when the design fails.
+    """
+    from ._validation import complete_pole_set
+    from .initialisation import _latent_pair, _place, affine_koopman_parameters
+    if plant.output is not plant.states:
+        return None
+    try:
+        op = plant.operating_point(options.operating_point or "auto") if isinstance(
+            options.operating_point, (str, type(None))) else None
+        x_e, u_e = (op.x, op.u) if op is not None else (
+            np.asarray(options.operating_point[0], float), np.asarray(options.operating_point[1], float))
+        A, B = plant.linearize(x_e, u_e)
+        design = complete_pole_set(poles, plant.n_states, options.extra_poles, label="the linear start")
+        k = _place(A, B, design, options.max_cond)
+        A_lat, B_lat = _latent_pair(A, B, len(poles))
+        return affine_koopman_parameters(k, x_e, u_e, A_lat, B_lat, poles, options.hidden, seed,
+                                         options.max_cond)
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+
+
+def _pathwise_config(options):
+    from .pathwise_train import PathwiseConfig
+    return PathwiseConfig(max_steps=options.pathwise_steps, batch_size=options.batch_size,
+                          lr=options.pathwise_lr, T=options.T, delay=options.delay,
+                          eval_every=options.pathwise_eval_every,
+                          patience=options.pathwise_patience, n_validation=options.n_validation,
+                          matching=options.matching)
+
+
+def _result_info(res, seed, wall, n_jobs):
+    return {"seed": seed, "wall_time": wall / n_jobs, "batch_wall_time": wall,
+            "stop_epoch": res.stop_epoch, "stop_reason": res.stop_reason,
+            "best_epoch": res.best_epoch, "n_skipped": res.n_skipped,
+            "best_validation_error": res.best_validation_error}
+
+
+def design_pathwise(plant, jobs, options, *, cache):
+    """The proposed policy trained by exact gradients through the plant model (model-based).
+
+    The policy is that of the proposed method, ``u = -F(A, B) psi(y)``.
+    Its start is chosen on the validation runs among the SN fit, the
+    data-driven linear starts and the textbook linearisation design (which
+    reads the equations); training differentiates the Hankel DMD eigenvalue
+    error of deterministic noisy closed-loop runs through the compiled RK4
+    simulator and its CasADi adjoint
+    (:func:`koopman_place.pathwise_train.train_pathwise`), keeping the best
+    validation parameters. Needs the plant's equations, as the
+    linearisation design does.
+    """
+    from .pathwise_train import train_pathwise
+    t0 = time.perf_counter()
+    policy, report, candidates = initial_policy(plant, jobs, options, cache)
+    extra = [model_based_candidate(plant, target, seed, options) for target, seed in jobs]
+    if any(c is not None for c in extra):
+        candidates = [dict(c, **({"linearize": e} if e is not None else {}))
+                      for c, e in zip(candidates, extra)]
+        policy, report = select_initialisation(plant, jobs, candidates, options)
+    results = train_pathwise(plant, policy, policy.poles, [s for _, s in jobs],
+                             _pathwise_config(options), callback=options.callback)
+    wall = time.perf_counter() - t0
+    out = []
+    for j, ((target, seed), res) in enumerate(zip(jobs, results)):
+        info = _result_info(res, seed, wall, len(jobs))
+        info.update(init=report[j]["chosen"], init_validation=report[j]["validation"],
+                    gradient="pathwise")
+        out.append(PolePlacementController(
+            plant, "pathwise", target, policy.select(j), model=model_from_policy(policy, j),
+            history=res.history, info=info, options=options))
+    return out
+
+
+PATHWISE = register_method(MethodSpec(
+    "pathwise", design_pathwise, trains=True, single_input=True, needs_model=True,
+    summary="the proposed policy trained by exact gradients through the plant model "
+            "(CasADi adjoint of the compiled RK4 rollout); needs the equations"))

@@ -75,6 +75,13 @@ class DesignOptions:
     restarts : int
         When training makes no progress on its start, train again from the
         next-best start, this many times at most (our choice: 1).
+    pathwise_lr : float
+        Adam learning rate of the pathwise methods (our choice: 1e-3).
+    pathwise_steps : int
+        Gradient steps at most of the pathwise methods (our choice: 200).
+    pathwise_eval_every, pathwise_patience : int
+        Validation interval and patience of the pathwise methods, in steps
+        (our choice: 5 and 50).
     operating_point : None, str or (array_like, array_like)
         Linearisation design only: ``(x_e, u_e)``, a rule (``"auto"``,
         ``"origin"``, ``"natural"``), or None for decision D9 of the README.
@@ -112,6 +119,10 @@ class DesignOptions:
     init: str = "select"
     init_bandwidths: tuple = (0.25, 0.5, 1.0)
     restarts: int = 1
+    pathwise_lr: float = 1e-3
+    pathwise_steps: int = 200
+    pathwise_eval_every: int = 5
+    pathwise_patience: int = 50
     operating_point: object = None
     data_integrator: str = "fast"
     progress: bool = False

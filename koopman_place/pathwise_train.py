@@ -51,8 +51,7 @@ class PathwiseConfig:
         A validation error must drop by more than this to count as an improvement.
     matching : {"nearest", "one-to-one"}
         Target-to-estimate matching of the training loss (see
-        :func:`koopman_place.dmd_loss.eigenvalue_loss`); validation uses the
-        paper's ``"nearest"`` error.
+        :func:`koopman_place.dmd_loss.eigenvalue_loss`) and of the validation.
     """
 
     max_steps: int = 200
@@ -160,7 +159,7 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
         pidx = np.repeat(idx, n_val)
         rows = pidx * n_val + np.tile(np.arange(n_val), len(idx))
         Y, _, _ = sim.forward(x0_val[rows], theta, T, pidx, ey_val[rows])
-        err = _errors(Y, targets[pidx], delay).reshape(len(idx), n_val).mean(1)
+        err = _errors(Y, targets[pidx], delay, config.matching).reshape(len(idx), n_val).mean(1)
         improved = np.zeros(P, dtype=bool)
         improved[idx] = err < best_err[idx] - config.min_delta
         val_step[n_val_done] = step
