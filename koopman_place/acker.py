@@ -207,7 +207,7 @@ def acker_np(A, B, poles, *, max_cond=1e8):
     return F.numpy().copy()
 
 
-def _check_pair(A, B):
+def _check_pair(A, B, single_input=True):
     A = _as_real_tensor(A, "A")
     B = _as_real_tensor(B, "B")
     if A.ndim < 2 or A.shape[-1] != A.shape[-2]:
@@ -216,9 +216,13 @@ def _check_pair(A, B):
     if K == 0:
         raise ValueError("A must be at least 1 x 1, got an empty matrix")
     if B.ndim < 2 or B.shape[-2] != K:
-        raise ValueError(f"B must have shape (..., K, 1) with K = {K} rows like A, "
+        cols = "1" if single_input else "J"
+        raise ValueError(f"B must have shape (..., K, {cols}) with K = {K} rows like A, "
                          f"got {tuple(B.shape)}")
-    if B.shape[-1] != 1:
+    if not single_input and B.shape[-1] == 0:
+        raise ValueError("B must have at least one column (input), got shape "
+                         f"{tuple(B.shape)}")
+    if single_input and B.shape[-1] != 1:
         raise ValueError(f"B has {B.shape[-1]} columns, but Ackermann's formula is "
                          f"single-input (B must be (..., K, 1)); for several inputs use "
                          f"control.place")
