@@ -25,8 +25,8 @@ __all__ = ["place", "place_np", "robust_gain_parameters", "gain_parameters",
 _F64 = torch.float64
 # The design-time optimiser: a fixed number of Adam steps from a few fixed
 # starting points, so the same inputs always give the same G.
-_N_STARTS = 4
-_N_STEPS = 60
+_N_STARTS = 2
+_N_STEPS = 40
 _LR = 0.1
 _SEED = 20240611
 
@@ -414,40 +414,62 @@ def robust_gain_parameters(A, B, poles):
         P = P.broadcast_to(batch + (K * K, K * J))[None]
         W = W.broadcast_to(batch + (K, K))[None]
     gen = torch.Generator().manual_seed(_SEED)
-    g = torch.randn((_N_STARTS,) + (1,) * len(batch) + (K * J, 1), generator=gen, dtype=_F64)
-    g = g.expand((_N_STARTS,) + batch + (K * J, 1)).clone().requires_grad_(True)
+    g = torch.randn((_N_STARTS,) + (1,) * len(batch) + (K * J,), generator=gen, dtype=_F64)
+    g = g.expand((_N_STARTS,) + batch + (K * J,)).clone()
     m = torch.zeros_like(g)
     v = torch.zeros_like(g)
     b1, b2 = 0.9, 0.999
-    with torch.enable_grad():
-        for step in range(1, _N_STEPS + 1):
-            loss = _inverse_loss(P, g, W, K)
-            grad, = torch.autograd.grad(loss.sum(), g)
-            with torch.no_grad():
-                grad = torch.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)
-                m.mul_(b1).add_(grad, alpha=1 - b1)
-                v.mul_(b2).addcmul_(grad, grad, value=1 - b2)
-                mhat = m / (1 - b1 ** step)
-                vhat = v / (1 - b2 ** step)
-                g -= _LR * mhat / (vhat.sqrt() + 1e-12)
-                # The loss is invariant to the scale of g; renormalising keeps
-                # the fixed step size meaningful.
-                g /= g.norm(dim=-2, keepdim=True) / np.sqrt(K)
+    best_g = g.clone()
+    best_loss = torch.full(g.shape[:-1], torch.inf, dtype=_F64)
     with torch.no_grad():
-        loss = _inverse_loss(P, g, W, K)
-        loss = torch.where(torch.isfinite(loss), loss, torch.inf)
-        best = loss.argmin(dim=0)
-        g = torch.take_along_dim(g, best[None, ..., None, None], dim=0)[0]
+        for step in range(1, _N_STEPS + 1):
+            loss, grad = _inverse_loss(P, g, W, K, grad=True)
+            # Adam does not descend monotonically: keep the best iterate seen.
+            better = loss < best_loss
+            best_loss = torch.where(better, loss, best_loss)
+            best_g = torch.where(better[..., None], g, best_g)
+            m.mul_(b1).add_(grad, alpha=1 - b1)
+            v.mul_(b2).addcmul_(grad, grad, value=1 - b2)
+            g.addcdiv_(m, (v / (1 - b2 ** step)).sqrt_().add_(1e-12),
+                       value=-_LR / (1 - b1 ** step))
+            # The loss is invariant to the scale of g; renormalising keeps
+            # the fixed step size meaningful.
+            g.mul_(np.sqrt(K) / g.norm(dim=-1, keepdim=True))
+        loss, _ = _inverse_loss(P, g, W, K)
+        better = loss < best_loss
+        best_loss = torch.where(better, loss, best_loss)
+        best_g = torch.where(better[..., None], g, best_g)
+        best = best_loss.argmin(dim=0)
+        g = torch.take_along_dim(best_g, best[None, ..., None], dim=0)[0]
         return g.reshape(batch + (K, J)).mT.contiguous()
 
 
-def _inverse_loss(P, g, W, K):
-    X = _unvec(P @ g, K)
-    n2 = (X * X).sum(dim=-2, keepdim=True) @ W
-    Xn = X / n2.clamp_min(1e-300).sqrt()
-    Y, info = torch.linalg.inv_ex(Xn)
-    loss = (Y * Y).sum(dim=(-2, -1))
-    return torch.where(info == 0, loss.log(), torch.full_like(loss, torch.inf))
+def _mm(a, b):
+    # For the tiny matrices here a broadcast product beats batched matmul.
+    return (a[..., :, :, None] * b[..., None, :, :]).sum(dim=-2)
+
+
+def _inverse_loss(P, g, W, K, grad=False):
+    """log ||X_n^{-1}||_F^2 for vec X = P g, and its gradient in g (by hand: twice as fast).
+
+    Works on the transpose ``Xt = X^T`` (rows are the columns of X), which
+    is what the column-major ``vec X`` reshapes to without a copy.
+    """
+    Xt = (P * g[..., None, :]).sum(dim=-1).reshape(g.shape[:-1] + (K, K))
+    n2 = (W * (Xt * Xt).sum(dim=-1)[..., None, :]).sum(dim=-1).clamp_min(1e-300)
+    s = n2.rsqrt()
+    Yt, info = torch.linalg.inv_ex(Xt * s[..., :, None])
+    phi = (Yt * Yt).sum(dim=(-2, -1))
+    good = (info == 0) & torch.isfinite(phi) & (phi > 0)
+    loss = torch.where(good, phi.log(), torch.inf)
+    if not grad:
+        return loss, None
+    # d log phi / d X_n = -2 Y^T Y Y^T / phi; then through X_n = X diag(s(X)).
+    Gnt = _mm(_mm(Yt.mT, Yt), Yt.mT) * (-2 / torch.where(good, phi, 1.0))[..., None, None]
+    q = (Gnt * Xt).sum(dim=-1) * s ** 3
+    Gt = Gnt * s[..., :, None] - Xt * (W * q[..., None, :]).sum(dim=-1)[..., :, None]
+    Gt = torch.where(good[..., None, None], Gt, torch.zeros((), dtype=_F64))
+    return loss, (P * Gt.reshape(Gt.shape[:-2] + (K * K, 1))).sum(dim=-2)
 
 
 def _check_G(G, J, K):
