@@ -25,8 +25,8 @@ __all__ = ["place", "place_np", "robust_gain_parameters", "gain_parameters",
 _F64 = torch.float64
 # The design-time optimiser: a fixed number of Adam steps from a few fixed
 # starting points, so the same inputs always give the same G.
-_N_STARTS = 2
-_N_STEPS = 40
+_N_STARTS = 3
+_N_STEPS = 50
 _LR = 0.1
 _SEED = 20240611
 
@@ -439,7 +439,12 @@ def robust_gain_parameters(A, B, poles):
         better = loss < best_loss
         best_loss = torch.where(better, loss, best_loss)
         best_g = torch.where(better[..., None], g, best_g)
-        best = best_loss.argmin(dim=0)
+        # The starts are ranked by the 2-norm condition number itself, of which
+        # the smooth loss is only a proxy.
+        cond = _normalised_cond(_unvec((P * best_g[..., None, :]).sum(dim=-1)[..., None], K),
+                                W)
+        cond = torch.where(torch.isfinite(best_loss), cond, torch.inf)
+        best = cond.argmin(dim=0)
         g = torch.take_along_dim(best_g, best[None, ..., None], dim=0)[0]
         return g.reshape(batch + (K, J)).mT.contiguous()
 
