@@ -9,6 +9,7 @@ controlled nonlinear plant approach the target poles.
 """
 
 from .acker import ControllabilityError, acker, acker_np
+from .place import place, place_np
 from .design import (METHODS, DesignOptions, PolePlacementController, design_many,
                      design_pole_placement, identify_sn, load_controller)
 from .dmd import eigenvalue_error, hankel_dmd_eigvals
@@ -21,8 +22,8 @@ from .specs import PoleSpec, poles_from_spec, spec_from_poles
 
 __version__ = "0.1.0"
 
-__all__ = ["acker", "acker_np", "ControllabilityError", "hankel_dmd_eigvals", "eigenvalue_error",
-           "design_pole_placement", "design_many", "PolePlacementController", "DesignOptions",
+__all__ = ["acker", "acker_np", "place", "place_np", "ControllabilityError", "hankel_dmd_eigvals",
+           "eigenvalue_error", "design_pole_placement", "design_many", "PolePlacementController", "DesignOptions",
            "load_controller", "METHODS", "identify_sn", "TrainConfig", "TrainResult",
            "train_policy_gradient", "evaluate_policies", "fit_linear_model",
            "fit_koopman_autoencoder", "AutoencoderConfig", "FastSimulator",

@@ -26,8 +26,10 @@ _F64 = torch.float64
 # The design-time optimiser: a fixed number of Adam steps from a few fixed
 # starting points, so the same inputs always give the same G.
 _N_STARTS = 3
-_N_STEPS = 50
-_LR = 0.1
+_N_STEPS = 30
+_LR = 0.05
+_N_ROUNDS = 6
+_ROUND_TOL = 0.01
 _SEED = 20240611
 
 
@@ -121,6 +123,7 @@ def place(A, B, poles, *, G=None, max_cond=1e8, safe=False):
         raise TypeError(f"safe must be a bool, got {type(safe).__name__}")
     K, J = A.shape[-1], B.shape[-1]
     canon = check_pole_batch(poles, n=K, name="poles")
+    _batch_shape(A, B, None, canon)
     if G is None:
         with torch.no_grad():
             G = robust_gain_parameters(A, B, canon)
@@ -400,8 +403,8 @@ def robust_gain_parameters(A, B, poles):
     A, B, _ = _check_pair(A, B, single_input=False)
     K, J = A.shape[-1], B.shape[-1]
     canon = check_pole_batch(poles, n=K, name="poles")
+    batch = _batch_shape(A, B, None, canon)
     Lam, W = _block_form(canon, J)
-    batch = torch.broadcast_shapes(A.shape[:-2], B.shape[:-2], canon.shape[:-1])
     if J == 1:
         return torch.ones(batch + (1, K), dtype=_F64)
     with torch.no_grad():
@@ -411,41 +414,55 @@ def robust_gain_parameters(A, B, poles):
         IB = IB.reshape(B.shape[:-2] + (K * K, K * J))
         P, info = torch.linalg.solve_ex(M, IB)
         P = torch.where((info == 0)[..., None, None], P, torch.zeros((), dtype=_F64))
-        P = P.broadcast_to(batch + (K * K, K * J))[None]
-        W = W.broadcast_to(batch + (K, K))[None]
-    gen = torch.Generator().manual_seed(_SEED)
-    g = torch.randn((_N_STARTS,) + (1,) * len(batch) + (K * J,), generator=gen, dtype=_F64)
-    g = g.expand((_N_STARTS,) + batch + (K * J,)).clone()
-    m = torch.zeros_like(g)
-    v = torch.zeros_like(g)
-    b1, b2 = 0.9, 0.999
-    best_g = g.clone()
-    best_loss = torch.full(g.shape[:-1], torch.inf, dtype=_F64)
-    with torch.no_grad():
-        for step in range(1, _N_STEPS + 1):
-            loss, grad = _inverse_loss(P, g, W, K, grad=True)
-            # Adam does not descend monotonically: keep the best iterate seen.
-            better = loss < best_loss
-            best_loss = torch.where(better, loss, best_loss)
-            best_g = torch.where(better[..., None], g, best_g)
-            m.mul_(b1).add_(grad, alpha=1 - b1)
-            v.mul_(b2).addcmul_(grad, grad, value=1 - b2)
-            g.addcdiv_(m, (v / (1 - b2 ** step)).sqrt_().add_(1e-12),
-                       value=-_LR / (1 - b1 ** step))
-            # The loss is invariant to the scale of g; renormalising keeps
-            # the fixed step size meaningful.
-            g.mul_(np.sqrt(K) / g.norm(dim=-1, keepdim=True))
-        loss, _ = _inverse_loss(P, g, W, K)
-        better = loss < best_loss
-        best_loss = torch.where(better, loss, best_loss)
-        best_g = torch.where(better[..., None], g, best_g)
+        # Flat batch, with the starts along their own leading axis.
+        R = int(np.prod(batch, dtype=np.int64))
+        P = P.broadcast_to(batch + (K * K, K * J)).reshape(1, R, K * K, K * J)
+        W = W.broadcast_to(batch + (K, K)).reshape(1, R, K, K)
+        gen = torch.Generator().manual_seed(_SEED)
+        g0 = torch.randn(_N_STARTS, 1, K * J, generator=gen, dtype=_F64)
+        g = g0.expand(_N_STARTS, R, K * J).clone()
+        best_g = g.clone()
+        best_loss = torch.full((_N_STARTS, R), torch.inf, dtype=_F64)
+        m, v = torch.zeros_like(g), torch.zeros_like(g)
+        active = torch.arange(R)
+        step = 0
+        for _ in range(_N_ROUNDS):
+            Pa, Wa = P[:, active], W[:, active]
+            ga, ma, va = g[:, active], m[:, active], v[:, active]
+            bl, bg = best_loss[:, active], best_g[:, active]
+            before = bl.amin(dim=0)
+            for _ in range(_N_STEPS):
+                step += 1
+                loss, grad = _inverse_loss(Pa, ga, Wa, K, grad=True)
+                # Adam does not descend monotonically: keep the best iterate.
+                better = loss < bl
+                bl = torch.where(better, loss, bl)
+                bg = torch.where(better[..., None], ga, bg)
+                ma.mul_(0.9).add_(grad, alpha=0.1)
+                va.mul_(0.999).addcmul_(grad, grad, value=0.001)
+                ga.addcdiv_(ma, (va / (1 - 0.999 ** step)).sqrt_().add_(1e-12),
+                            value=-_LR / (1 - 0.9 ** step))
+                # The loss is invariant to the scale of g; renormalising keeps
+                # the fixed step size meaningful.
+                ga.mul_(np.sqrt(K) / ga.norm(dim=-1, keepdim=True))
+            loss, _ = _inverse_loss(Pa, ga, Wa, K)
+            better = loss < bl
+            bl = torch.where(better, loss, bl)
+            bg = torch.where(better[..., None], ga, bg)
+            g[:, active], m[:, active], v[:, active] = ga, ma, va
+            best_loss[:, active], best_g[:, active] = bl, bg
+            # Only the elements still improving get another round: most
+            # converge in the first, clustered poles can need several.
+            improving = bl.amin(dim=0) < before - _ROUND_TOL
+            active = active[improving]
+            if active.numel() == 0:
+                break
         # The starts are ranked by the 2-norm condition number itself, of which
         # the smooth loss is only a proxy.
-        cond = _normalised_cond(_unvec((P * best_g[..., None, :]).sum(dim=-1)[..., None], K),
-                                W)
+        cond = _normalised_cond(_unvec((P * best_g[..., None, :]).sum(dim=-1)[..., None], K), W)
         cond = torch.where(torch.isfinite(best_loss), cond, torch.inf)
         best = cond.argmin(dim=0)
-        g = torch.take_along_dim(best_g, best[None, ..., None], dim=0)[0]
+        g = best_g[best, torch.arange(R)]
         return g.reshape(batch + (K, J)).mT.contiguous()
 
 
@@ -489,12 +506,15 @@ def _check_G(G, J, K):
 
 
 def _batch_shape(A, B, G, canon):
+    shapes = [A.shape[:-2], B.shape[:-2], canon.shape[:-1]]
+    if G is not None:
+        shapes.append(G.shape[:-2])
     try:
-        return torch.broadcast_shapes(A.shape[:-2], B.shape[:-2], G.shape[:-2], canon.shape[:-1])
+        return torch.broadcast_shapes(*shapes)
     except RuntimeError:
-        raise ValueError(f"batch shapes of A {tuple(A.shape[:-2])}, B {tuple(B.shape[:-2])}, "
-                         f"G {tuple(G.shape[:-2])} and poles {tuple(canon.shape[:-1])} "
-                         f"do not broadcast") from None
+        g = f", G {tuple(G.shape[:-2])}" if G is not None else ""
+        raise ValueError(f"batch shapes of A {tuple(A.shape[:-2])}, B {tuple(B.shape[:-2])}{g} "
+                         f"and poles {tuple(canon.shape[:-1])} do not broadcast") from None
 
 
 def _vec(X):
