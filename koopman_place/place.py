@@ -25,11 +25,11 @@ __all__ = ["place", "place_np", "robust_gain_parameters", "gain_parameters",
 _F64 = torch.float64
 # The design-time optimiser: a fixed number of Adam steps from a few fixed
 # starting points, so the same inputs always give the same G.
-_N_STARTS = 3
-_N_STEPS = 30
+_N_STARTS = 2
+_N_STEPS = 20
 _LR = 0.05
-_N_ROUNDS = 6
-_ROUND_TOL = 0.01
+_N_ROUNDS = 8
+_ROUND_TOL = 0.03
 _SEED = 20240611
 
 
@@ -389,10 +389,20 @@ def robust_gain_parameters(A, B, poles):
     It minimises ``||X_n^{-1}||_F^2``, the sum of the squared condition
     numbers of the individual eigenvalues (``X_n`` is ``X`` with normalised
     columns, so ``||X_n||_F^2 = K`` and this bounds ``cond(X_n)^2 / K``
-    from above), over ``G``: a fixed number of Adam steps on
-    ``vec X = M^{-1} (I (x) B) vec G`` from a few fixed starting points,
-    keeping the best. Deterministic: the same inputs give the same ``G``.
+    from above), over ``G``: Adam steps (with a hand-written gradient) on
+    ``vec X = M^{-1} (I (x) B) vec G`` from two fixed starting points, in
+    rounds of 20 steps; an element gets another round (at most 8) only
+    while its loss still fell by more than 0.03 in the second half of the
+    last one, which is what pairs with clustered poles need. The best
+    iterate of each start is kept and the start with the smaller 2-norm
+    condition number wins. Deterministic: the same inputs give the same
+    ``G`` (and an element gets the same ``G`` alone as in a batch, to rounding).
     For ``J = 1`` the gain does not depend on ``G`` and no search is run.
+
+    Measured (``benchmarks/bench_place.py``, 200 random pairs, n = 4..8,
+    J = 2..3, distinct poles): the condition number of the closed-loop
+    eigenvectors is within a factor 0.6 .. 2.1 of scipy's Tits-Yang
+    (``control.place``), median 0.99.
 
     Examples
     --------
@@ -430,8 +440,9 @@ def robust_gain_parameters(A, B, poles):
             Pa, Wa = P[:, active], W[:, active]
             ga, ma, va = g[:, active], m[:, active], v[:, active]
             bl, bg = best_loss[:, active], best_g[:, active]
-            before = bl.amin(dim=0)
-            for _ in range(_N_STEPS):
+            for i in range(_N_STEPS):
+                if i == _N_STEPS // 2:
+                    halfway = bl.amin(dim=0)
                 step += 1
                 loss, grad = _inverse_loss(Pa, ga, Wa, K, grad=True)
                 # Adam does not descend monotonically: keep the best iterate.
@@ -451,9 +462,10 @@ def robust_gain_parameters(A, B, poles):
             bg = torch.where(better[..., None], ga, bg)
             g[:, active], m[:, active], v[:, active] = ga, ma, va
             best_loss[:, active], best_g[:, active] = bl, bg
-            # Only the elements still improving get another round: most
-            # converge in the first, clustered poles can need several.
-            improving = bl.amin(dim=0) < before - _ROUND_TOL
+            # Only the elements still improving in the second half of the
+            # round get another: most converge in the first, clustered poles
+            # can need several.
+            improving = bl.amin(dim=0) < halfway - _ROUND_TOL
             active = active[improving]
             if active.numel() == 0:
                 break
