@@ -1,4 +1,4 @@
-"""Multi-input pole placement: accuracy, robustness and speed of koopman_place.place vs control.place.
+"""Multi-input pole placement: accuracy, robustness and speed of place vs control.place.
 
 Run from the repository root::
 

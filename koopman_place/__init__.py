@@ -23,8 +23,8 @@ from .specs import PoleSpec, poles_from_spec, spec_from_poles
 __version__ = "0.1.0"
 
 __all__ = ["acker", "acker_np", "place", "place_np", "ControllabilityError", "hankel_dmd_eigvals",
-           "eigenvalue_error", "design_pole_placement", "design_many", "PolePlacementController", "DesignOptions",
-           "load_controller", "METHODS", "identify_sn", "TrainConfig", "TrainResult",
+           "eigenvalue_error", "design_pole_placement", "design_many", "PolePlacementController",
+           "DesignOptions", "load_controller", "METHODS", "identify_sn", "TrainConfig", "TrainResult",
            "train_policy_gradient", "evaluate_policies", "fit_linear_model",
            "fit_koopman_autoencoder", "AutoencoderConfig", "FastSimulator",
            "poles_from_spec", "spec_from_poles", "PoleSpec", "pole_map", "pole_map_plot", "pzmap",

@@ -346,7 +346,7 @@ def gain_parameters(A, B, F, poles):
         Acl = A - B @ F
         M = _sylvester_matrix(Acl, Lam).broadcast_to(batch + (K * K, K * K))
         d = torch.from_numpy(_commutant_dim(canon, J)).broadcast_to(batch)
-        U, s, Vh = torch.linalg.svd(M)
+        Vh = torch.linalg.svd(M).Vh
         gen = torch.Generator().manual_seed(_SEED)
         w = torch.randn(K * K, 1, generator=gen, dtype=_F64)
         # Only the last d right singular vectors span the null space; the
