@@ -14,6 +14,7 @@ from .controller import PolePlacementController, load_controller
 from .design import design_many, design_pole_placement
 from .options import DesignOptions
 from .registry import MethodSpec, available_methods, get_method, register_method
+from .place import place, place_np
 from .dmd import eigenvalue_error, hankel_dmd_eigvals
 from .engine import TrainConfig, TrainResult, evaluate_policies, train_policy_gradient
 from .identification import (AutoencoderConfig, fit_koopman_autoencoder, fit_linear_model,
@@ -25,7 +26,8 @@ from .specs import PoleSpec, poles_from_spec, spec_from_poles
 
 __version__ = "0.1.0"
 
-__all__ = ["acker", "acker_np", "ControllabilityError", "hankel_dmd_eigvals", "eigenvalue_error",
+__all__ = ["acker", "acker_np", "place", "place_np", "ControllabilityError", "hankel_dmd_eigvals",
+           "eigenvalue_error",
            "design_pole_placement", "design_many", "PolePlacementController", "DesignOptions",
            "load_controller", "available_methods", "get_method", "register_method", "MethodSpec",
            "identify_sn", "identification_data", "TrainConfig", "TrainResult",
