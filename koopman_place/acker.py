@@ -136,37 +136,82 @@ def acker(A, B, poles, *, max_cond=1e8, safe=False):
 
     A = A.to(torch.float64)
     B = B.to(torch.float64)
-    eye = torch.eye(K, dtype=torch.float64)
-    ctrb = _ctrb(A, B)
-    delta = A + betas[..., 1, None, None] * eye
-    for k in range(2, K + 1):
-        delta = delta @ A + betas[..., k, None, None] * eye
-
+    if safe:
+        F, cond = _acker_unchecked(A, B, betas, max_cond, batch)
+        return F.to(dtype), cond
+    ctrb, delta = _ctrb(A, B), _delta(A, betas)
     cond, finite = _ctrb_cond(ctrb, delta)
     ok = finite & (cond <= max_cond) & (cond < _COND_LIMIT)
-    e_K = torch.zeros(K, 1, dtype=torch.float64)
-    e_K[-1] = 1.0
-    if safe:
-        ok = ok.broadcast_to(batch)
-        mask = ok[..., None, None]
-        # Swapping the rejected matrices for harmless ones before the solve
-        # keeps NaN and inf out of both the forward and the backward pass.
-        ctrb = torch.where(mask, ctrb, eye)
-        delta = torch.where(mask, delta, torch.zeros((), dtype=torch.float64))
-        z, info = torch.linalg.solve_ex(ctrb.mT, e_K)
-        F = z.mT @ delta
-        # An exact zero pivot despite a finite cond is the one case left.
-        F = torch.where((info == 0)[..., None, None], F, torch.zeros((), dtype=torch.float64))
-        cond = torch.where(finite, cond, torch.inf).broadcast_to(batch).clone()
-        return F.broadcast_to(batch + (1, K)).to(dtype), cond
-
     if not bool(ok.all()):
         _raise_uncontrollable(ok, cond, finite, max_cond)
-    z, info = torch.linalg.solve_ex(ctrb.mT, e_K)
+    z, info = torch.linalg.solve_ex(ctrb.mT, _unit_column(K))
     if bool((info != 0).any()):
         raise ControllabilityError("the controllability matrix is singular to working precision")
     F = z.mT @ delta
     return F.broadcast_to(batch + (1, K)).to(dtype)
+
+
+def _acker_unchecked(A, B, betas, max_cond, batch):
+    """The safe mode of :func:`acker` without argument checks: ``(F, cond)``.
+
+    `A`, `B` are finite float64 tensors of shapes ``(..., K, K)``, ``(..., K, 1)``,
+    `betas` the float64 coefficients ``(..., K + 1)`` of the target polynomial
+    (:func:`~koopman_place._validation.poly_from_poles`), `batch` their
+    broadcast batch shape. A policy calls this every training step with the
+    same constant poles, so it validates them and forms the betas once.
+    """
+    K = A.shape[-1]
+    eye = _eye(K)
+    ctrb, delta = _ctrb(A, B), _delta(A, betas)
+    cond, finite = _ctrb_cond(ctrb, delta)
+    ok = finite & (cond <= max_cond) & (cond < _COND_LIMIT)
+    if ok.shape != batch:
+        ok = ok.broadcast_to(batch)
+    mask = ok[..., None, None]
+    # Swapping the rejected matrices for harmless ones before the solve
+    # keeps NaN and inf out of both the forward and the backward pass.
+    ctrb = torch.where(mask, ctrb, eye)
+    delta = torch.where(mask, delta, _ZERO)
+    z, info = torch.linalg.solve_ex(ctrb.mT, _unit_column(K))
+    F = z.mT @ delta
+    # An exact zero pivot despite a finite cond is the one case left.
+    F = torch.where((info == 0)[..., None, None], F, _ZERO)
+    cond = torch.where(finite, cond, torch.inf)
+    cond = cond.broadcast_to(batch).clone() if cond.shape != batch else cond
+    if F.shape[:-2] != batch:
+        F = F.broadcast_to(batch + (1, K))
+    return F, cond
+
+
+_ZERO = torch.zeros((), dtype=torch.float64)
+_EYES = {}
+_UNITS = {}
+
+
+def _eye(K):
+    # Cached constants: never written to, so sharing them is safe.
+    if K not in _EYES:
+        _EYES[K] = torch.eye(K, dtype=torch.float64)
+    return _EYES[K]
+
+
+def _unit_column(K):
+    """``e_K``, the last unit vector as a ``(K, 1)`` column."""
+    if K not in _UNITS:
+        e = torch.zeros(K, 1, dtype=torch.float64)
+        e[-1] = 1.0
+        _UNITS[K] = e
+    return _UNITS[K]
+
+
+def _delta(A, betas):
+    """``Delta(A) = A^K + beta_1 A^(K-1) + ... + beta_K I`` by Horner's rule."""
+    K = A.shape[-1]
+    eye = _eye(K)
+    delta = A + betas[..., 1, None, None] * eye
+    for k in range(2, K + 1):
+        delta = delta @ A + betas[..., k, None, None] * eye
+    return delta
 
 
 def acker_np(A, B, poles, *, max_cond=1e8):

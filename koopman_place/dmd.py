@@ -99,11 +99,25 @@ def hankel_dmd_eigvals(Y, delay=5, rank=2):
     if not np.isfinite(Yt.numpy()).all():
         raise ValueError(f"Y must be finite, found {int((~torch.isfinite(Yt)).sum())} "
                          f"non-finite entries")
-    batch = Yt.shape[:-2]
     if Yt.numel() == 0:
-        out = torch.zeros(batch + (rank,), dtype=torch.complex128)
+        out = torch.zeros(Yt.shape[:-2] + (rank,), dtype=torch.complex128)
         return _like_input(out, is_torch, device)
+    return _like_input(_sort_eigvals(_hankel_dmd_eigvals_unsorted(Yt, delay, rank)),
+                       is_torch, device)
 
+
+def _hankel_dmd_eigvals_unsorted(Yt, delay, rank):
+    """Core of :func:`hankel_dmd_eigvals` without checks and without sorting.
+
+    `Yt` is a finite, non-empty float64 CPU tensor ``(..., T, D)`` and `delay`,
+    `rank` are valid ints: the trainer calls this every epoch with inputs it
+    built itself, where re-validating costs as much as the decomposition.
+    The eigenvalues come in LAPACK's order, which is enough for
+    :func:`_eigenvalue_error_unchecked` (a minimum does not depend on order).
+    """
+    T, D = Yt.shape[-2:]
+    batch = Yt.shape[:-2]
+    n_cols = T - delay
     rows = D * delay
     # Row i of Ht is (y_i, ..., y_{i+tau}) flattened time-major: Ht = H^T. For a
     # contiguous Y this is a view with overlapping strides, not a copy.
@@ -124,7 +138,7 @@ def hankel_dmd_eigvals(Y, delay=5, rank=2):
     s2_inv = s2.reciprocal().masked_fill_(s2 <= max(rows, n_cols) * _EPS * s2[..., :1], 0.0)
     # Ahat = U^T H2 V S^-1 with V = H1^T U S^-1, i.e. U^T (H2 H1^T) U S^-2.
     A_hat = (U.mT @ G[..., D:, :rows] @ U) * s2_inv[..., None, :]
-    return _like_input(_sort_eigvals(torch.linalg.eigvals(A_hat)), is_torch, device)
+    return torch.linalg.eigvals(A_hat)
 
 
 def eigenvalue_error(target, estimated):
@@ -176,6 +190,11 @@ def eigenvalue_error(target, estimated):
                          f"{tuple(e.shape[:-1])} do not broadcast") from None
     err = dist.min(dim=-1).values.mean(dim=-1)
     return _like_input(err, is_torch, device)
+
+
+def _eigenvalue_error_unchecked(target, estimated):
+    """:func:`eigenvalue_error` on complex128 tensors of matching batch shape, without checks."""
+    return torch.abs(target[..., :, None] - estimated[..., None, :]).min(dim=-1).values.mean(dim=-1)
 
 
 def _as_real_float64(x, name):

@@ -13,6 +13,7 @@ are kept and a policy stops after ``patience`` epochs without improvement.
 
 import dataclasses
 import math
+import sys
 import time
 import warnings
 
@@ -20,8 +21,9 @@ import numpy as np
 import torch
 
 from ._validation import check_pole_batch
-from .dmd import eigenvalue_error, hankel_dmd_eigvals
-from .nn import flatten_layers, mlp_forward
+from .dmd import (_eigenvalue_error_unchecked, _hankel_dmd_eigvals_unsorted, eigenvalue_error,
+                  hankel_dmd_eigvals)
+from .nn import batch_of_two, flatten_layers, mlp_forward
 from .optim import BatchedAdam
 from .simulator import fast_simulator
 
@@ -74,8 +76,10 @@ class TrainConfig:
         A validation error must drop by more than this to count as an improvement.
     max_cond : float
         Ackermann steps whose controllability matrix is worse conditioned are skipped.
-    progress : bool
-        Show a tqdm progress bar.
+    progress : bool or None
+        Show a tqdm progress bar (with an ETA against `max_epochs`, which
+        early stopping may beat) once training has run for a few seconds.
+        None (default): only when standard error is a terminal.
     """
 
     max_epochs: int = 10_000
@@ -90,7 +94,7 @@ class TrainConfig:
     n_validation: int = 20
     min_delta: float = 0.0
     max_cond: float = 1e8
-    progress: bool = False
+    progress: object = None
 
     def __post_init__(self):
         for name in ("max_epochs", "batch_size", "T", "delay", "eval_every", "patience",
@@ -108,6 +112,18 @@ class TrainConfig:
             raise ValueError(f"lr must be positive and finite, got {self.lr}")
         if self.T <= self.delay:
             raise ValueError(f"T ({self.T}) must exceed delay ({self.delay})")
+        if self.progress is not None and not isinstance(self.progress, (bool, np.bool_)):
+            raise TypeError(f"progress must be None, True or False, got "
+                            f"{type(self.progress).__name__}")
+
+    def show_progress(self):
+        """Whether to show the progress bar: `progress`, or if None, whether stderr is a terminal."""
+        if self.progress is not None:
+            return bool(self.progress)
+        try:
+            return sys.stderr.isatty()
+        except (AttributeError, ValueError):      # replaced or closed stderr
+            return False
 
     def resolved_sigma(self, plant):
         """The exploration std as an array of length J."""
@@ -197,8 +213,22 @@ def closed_loop_runs(plant, policy, x0, T, policy_index=None, ey=None, eu=None):
 
 
 def _errors(Y, targets_per_run, delay):
-    lam = hankel_dmd_eigvals(torch.from_numpy(Y), delay=delay, rank=targets_per_run.shape[-1])
-    return eigenvalue_error(torch.from_numpy(np.ascontiguousarray(targets_per_run)), lam).numpy()
+    """Eigenvalue error of each run: ``Y (N, T, D)`` against its targets ``(N, K)`` -> ``(N,)`` numpy.
+
+    Y comes from the simulator, the targets were checked once by the caller:
+    valid input takes the unchecked path of :mod:`koopman_place.dmd`, and
+    anything else the public functions, which raise the usual errors.
+    """
+    Yt = torch.from_numpy(Y) if isinstance(Y, np.ndarray) else Y
+    t = (targets_per_run if torch.is_tensor(targets_per_run)
+         else torch.from_numpy(np.ascontiguousarray(targets_per_run, dtype=np.complex128)))
+    K = t.shape[-1]
+    T, D = Yt.shape[-2:]
+    fast = (Yt.dtype == torch.float64 and Yt.numel() > 0 and delay < T
+            and K <= min(D * delay, T - delay) and bool(np.isfinite(Yt.numpy()).all()))
+    if not fast:
+        return eigenvalue_error(t, hankel_dmd_eigvals(Yt, delay=delay, rank=K)).numpy()
+    return _eigenvalue_error_unchecked(t, _hankel_dmd_eigvals_unsorted(Yt, delay, K)).numpy()
 
 
 def evaluate_policies(plant, policy, targets, n_runs=50, seed=123, T=200, delay=5):
@@ -262,6 +292,65 @@ def policy_gradient_loss(layers, Y, U, rewards, sigma, gamma):
     return -(adv * logp).sum(-1).mean(-1)
 
 
+def _policy_gradient_grads(layers, Y, U, rewards, sigma, discount):
+    """:func:`policy_gradient_loss` and its gradient in the layers, without autograd.
+
+    The loss of small policies is a few dozen tensor operations, and the
+    autograd graph over them costs more than the arithmetic. This evaluates
+    the same loss and back-propagates by hand with the operations autograd
+    would run, in the same order.
+
+    Parameters
+    ----------
+    layers : list of (W, b)
+        Detached layers of ``P`` policies.
+    Y, U, rewards, sigma :
+        As :func:`policy_gradient_loss`.
+    discount : torch.Tensor, shape (T-1,)
+        ``gamma^(T-2-t)``.
+
+    Returns
+    -------
+    loss : torch.Tensor, shape (P,)
+    grads : list of (dW, db)
+        The gradient of ``loss.sum()``, shaped like `layers`.
+    """
+    P, B, T, D = Y.shape
+    J = U.shape[-1]
+    single = P == 1
+    x = Y[:, :, :-1].reshape(P, B * (T - 1), D)
+    adv = (rewards - rewards.mean(dim=1, keepdim=True)).unsqueeze(-1) * discount
+    if single:
+        # As in mlp_forward: a batch of one would take another (GEMM) rounding path.
+        x, *flat = batch_of_two(x, *[t for layer in layers for t in layer])
+        layers = list(zip(flat[::2], flat[1::2]))
+    hs = [x]
+    last = len(layers) - 1
+    for i, (W, b) in enumerate(layers):
+        h = torch.baddbmm(b.unsqueeze(1), hs[-1], W.transpose(1, 2))
+        hs.append(torch.relu(h) if i < last else h)
+    mean = hs.pop()
+    if single:
+        mean = mean[:1]
+    q = (U - mean.reshape(P, B, T - 1, J)) / sigma
+    loss = -(adv * (-0.5 * (q ** 2).sum(-1))).sum(-1).mean(-1)
+    # d loss / d mean: -(1/B) adv d logp / d mean, with d logp / d mean = q / sigma.
+    g = ((adv * (-1.0 / B)).unsqueeze(-1) * q / sigma).reshape(P, B * (T - 1), J)
+    if single:
+        g = torch.cat([g, torch.zeros_like(g)])
+    grads = []
+    for i in range(last, -1, -1):
+        W, _ = layers[i]
+        h = hs[i]
+        grads.append((torch.bmm(h.mT, g).mT, g.sum(1)))
+        if i > 0:
+            g = torch.where(h > 0, torch.bmm(g, W), torch.zeros((), dtype=g.dtype))
+    grads = grads[::-1]
+    if single:
+        grads = [(dW[:1], db[:1]) for dW, db in grads]
+    return loss, grads
+
+
 def train_policy_gradient(plant, policy, targets, seeds, config=None, callback=None):
     """Train a batch of policies by REINFORCE with early stopping.
 
@@ -298,138 +387,211 @@ def train_policy_gradient(plant, policy, targets, seeds, config=None, callback=N
     K = np.shape(targets)[-1]
     targets = check_pole_batch(np.broadcast_to(np.asarray(targets, dtype=complex), (P, K)),
                                name="targets")
-    sigma = config.resolved_sigma(plant)
-    sigma_t = torch.as_tensor(sigma, dtype=torch.float64)
-    B, T, delay = config.batch_size, config.T, config.delay
-    sim = fast_simulator(plant, policy.layer_sizes)
+    state = _TrainState(plant, policy, targets, seeds, config)
+    state.validate(0)
+    bar = _progress_bar(config, P)
+    try:
+        while state.epoch < config.max_epochs and state.active.any():
+            state.step()
+            if state.epoch % config.eval_every == 0 or state.epoch == config.max_epochs:
+                state.validate(state.epoch)
+                if bar is not None:
+                    bar.set_postfix(active=int(state.active.sum()),
+                                    best_val=float(np.min(state.best_err)), refresh=False)
+            if bar is not None:
+                bar.update(1)
+            if callback is not None and callback(state.info()):
+                state.stop_active("callback")
+                break
+    except KeyboardInterrupt:
+        # Long jobs lose nothing: keep the best parameters found so far.
+        warnings.warn(f"training interrupted at epoch {state.epoch}; returning the best "
+                      f"parameters so far", RuntimeWarning, stacklevel=2)
+        state.stop_active("interrupted")
+    finally:
+        if bar is not None:
+            bar.close()
+    return state.results()
 
-    train_rngs = run_rngs(seeds, "train")
-    x0_val, ey_val, _ = _draw(plant, run_rngs(seeds, "validation"), config.n_validation, T)
-    n_val = config.n_validation
 
-    params = list(policy.params.values())
-    opt = BatchedAdam(params, lr=config.lr)
-    best = [p.detach().clone() for p in params]
-    best_err = np.full(P, np.inf)
-    best_epoch = np.zeros(P, dtype=np.int64)
-    active = np.ones(P, dtype=bool)
-    stop_epoch = np.zeros(P, dtype=np.int64)
-    stop_reason = np.array(["max_epochs"] * P, dtype=object)
-    n_skipped = np.zeros(P, dtype=np.int64)
-    # Histories as (P, epochs) arrays: NaN where a policy had stopped.
-    hist_reward = np.full((P, config.max_epochs), np.nan)
-    hist_time = np.full(config.max_epochs, np.nan)
-    n_checks = config.max_epochs // config.eval_every + 2
-    val_error = np.full((P, n_checks), np.nan)
-    val_epoch = np.zeros(n_checks, dtype=np.int64)
-    n_val_done = 0
-    t_start = time.perf_counter()
+def _progress_bar(config, P):
+    if not config.show_progress():
+        return None
+    from tqdm.auto import tqdm
+    # delay: short designs (tests, examples) finish before a bar would appear.
+    return tqdm(total=config.max_epochs, desc=f"training {P} polic{'y' if P == 1 else 'ies'}",
+                unit="epoch", delay=3.0, file=sys.stderr, dynamic_ncols=True)
 
-    def validate(epoch):
-        nonlocal n_val_done
-        idx = np.flatnonzero(active)
-        theta = policy.theta()
+
+class _TrainState:
+    """Everything one call of :func:`train_policy_gradient` keeps between epochs.
+
+    Per policy: the best parameters so far, their validation error and
+    epoch, whether it is still training, why and when it stopped, skipped
+    steps and its histories. :meth:`step` runs one epoch of the active
+    policies, :meth:`validate` one validation, :meth:`results` packs up.
+    """
+
+    def __init__(self, plant, policy, targets, seeds, config):
+        P = policy.n_policies
+        self.plant, self.policy, self.config, self.P = plant, policy, config, P
+        B, T = config.batch_size, config.T
+        K, D = targets.shape[-1], plant.n_outputs
+        if K > min(D * config.delay, T - config.delay):
+            raise ValueError(f"{K} target poles exceed min(D * delay, T - delay) = "
+                             f"min({D * config.delay}, {T - config.delay}), the rank of the "
+                             f"Hankel matrix")
+        self.targets = torch.from_numpy(np.ascontiguousarray(targets))
+        self.sigma = config.resolved_sigma(plant)
+        self.sigma_t = torch.as_tensor(self.sigma, dtype=torch.float64)
+        self.discount = config.gamma ** torch.arange(T - 2, -1, -1, dtype=torch.float64)
+        self.sim = fast_simulator(plant, policy.layer_sizes)
+        self.train_rngs = run_rngs(seeds, "train")
+        self.x0_val, self.ey_val, _ = _draw(plant, run_rngs(seeds, "validation"),
+                                            config.n_validation, T)
+
+        self.params = list(policy.params.values())
+        self.opt = BatchedAdam(self.params, lr=config.lr)
+        self.best = [p.detach().clone() for p in self.params]
+        self.best_err = np.full(P, np.inf)
+        self.best_epoch = np.zeros(P, dtype=np.int64)
+        self.active = np.ones(P, dtype=bool)
+        self.stop_epoch = np.zeros(P, dtype=np.int64)
+        self.stop_reason = np.array(["max_epochs"] * P, dtype=object)
+        self.n_skipped = np.zeros(P, dtype=np.int64)
+        # Histories as (P, epochs) arrays: NaN where a policy had stopped.
+        self.hist_reward = np.full((P, config.max_epochs), np.nan)
+        self.hist_time = np.full(config.max_epochs, np.nan)
+        n_checks = config.max_epochs // config.eval_every + 2
+        self.val_error = np.full((P, n_checks), np.nan)
+        self.val_epoch = np.zeros(n_checks, dtype=np.int64)
+        self.n_val_done = 0
+        self.epoch = 0
+        self.t_start = time.perf_counter()
+        self._batch = None
+
+    # ------------------------------------------------------------ an epoch
+    def _active_batch(self):
+        """Index arrays of the active policies, rebuilt only when the active set changes."""
+        idx = np.flatnonzero(self.active)
+        if self._batch is None or not np.array_equal(self._batch["idx"], idx):
+            pidx = np.repeat(idx, self.config.batch_size)
+            self._batch = {"idx": idx, "all": len(idx) == self.P, "sel": torch.from_numpy(idx),
+                           "pidx": pidx, "targets": self.targets[torch.from_numpy(pidx)]}
+        return self._batch
+
+    def step(self):
+        """One epoch of the active policies: rollouts, rewards, gradient, masked Adam step."""
+        self.epoch += 1
+        cfg, P = self.config, self.P
+        B, T = cfg.batch_size, cfg.T
+        batch = self._active_batch()
+        idx, sel = batch["idx"], batch["sel"]
+        Pa = len(idx)
+        layers, ok = self.policy.layers()
+        x0, ey, eu = _draw(self.plant, [self.train_rngs[p] for p in idx], B, T, self.sigma)
+        Y, U, _ = self.sim.closed_loop(x0, flatten_layers(layers), T, batch["pidx"], ey, eu)
+        rewards = torch.from_numpy(-_errors(Y, batch["targets"], cfg.delay).reshape(Pa, B))
+
+        detached = [(W.detach(), b.detach()) for W, b in layers]
+        if not batch["all"]:
+            detached = [(W[sel], b[sel]) for W, b in detached]
+        loss, grads = _policy_gradient_grads(
+            detached, torch.from_numpy(Y).view(Pa, B, T, -1),
+            torch.from_numpy(U).view(Pa, B, T - 1, -1), rewards, self.sigma_t, self.discount)
+        if not batch["all"]:
+            grads = [(_scatter(dW, sel, P), _scatter(db, sel, P)) for dW, db in grads]
+        self.opt.zero_grad()
+        outputs, grad_out = [], []
+        for (W, b), (dW, db) in zip(layers, grads):
+            for t, g in ((W, dW), (b, db)):
+                if t.requires_grad:
+                    outputs.append(t)
+                    grad_out.append(g)
+        # The rest of the chain (the Ackermann gain of a Koopman policy, say) by autograd.
+        torch.autograd.backward(outputs, grad_out)
+        flat = self.opt.flat_grad()
+        finite = torch.isfinite(loss) & torch.isfinite(flat[sel] if not batch["all"] else flat).all(1)
+        step_ok = finite & (ok if batch["all"] else ok[sel])
+        if batch["all"]:
+            mask = step_ok
+        else:
+            mask = torch.zeros(P, dtype=torch.bool)
+            mask[sel] = step_ok
+        self.opt.step(mask, flat)
+        self.n_skipped[idx] += (~step_ok).numpy()
+
+        self.hist_time[self.epoch - 1] = time.perf_counter() - self.t_start
+        mean_r = rewards.mean(1).numpy()
+        self.hist_reward[idx, self.epoch - 1] = mean_r
+        self.stop_epoch[self.active] = self.epoch
+        self.last_mean_reward = mean_r
+
+    def info(self):
+        """What the callback sees after an epoch (and its validation, if any)."""
+        return {"epoch": self.epoch, "active": self.active.copy(),
+                "mean_reward": self.last_mean_reward, "best_validation_error": self.best_err.copy(),
+                "n_skipped": self.n_skipped.copy()}
+
+    # ---------------------------------------------------------- validation
+    def validate(self, epoch):
+        """Deterministic runs on the fixed validation set; keep improvements, stop stale policies."""
+        cfg, n_val = self.config, self.config.n_validation
+        idx = np.flatnonzero(self.active)
         pidx = np.repeat(idx, n_val)
         rows = (pidx * n_val) + np.tile(np.arange(n_val), len(idx))
-        Y, _, _ = sim.closed_loop(x0_val[rows], theta, T, pidx, ey_val[rows])
-        err = _errors(Y, targets[pidx], delay).reshape(len(idx), n_val).mean(1)
-        improved = np.zeros(P, dtype=bool)
-        improved[idx] = err < best_err[idx] - config.min_delta
-        val_epoch[n_val_done] = epoch
-        val_error[idx, n_val_done] = err
-        n_val_done += 1
+        Y, _, _ = self.sim.closed_loop(self.x0_val[rows], self.policy.theta(), cfg.T, pidx,
+                                       self.ey_val[rows])
+        err = _errors(Y, self.targets[torch.from_numpy(pidx)], cfg.delay).reshape(
+            len(idx), n_val).mean(1)
+        improved = np.zeros(self.P, dtype=bool)
+        improved[idx] = err < self.best_err[idx] - cfg.min_delta
+        self.val_epoch[self.n_val_done] = epoch
+        self.val_error[idx, self.n_val_done] = err
+        self.n_val_done += 1
         if improved.any():
-            best_err[improved] = err[improved[idx]]
-            best_epoch[improved] = epoch
+            self.best_err[improved] = err[improved[idx]]
+            self.best_epoch[improved] = epoch
             mask = torch.from_numpy(improved)
             with torch.no_grad():
                 # One list assignment, so an interrupt never leaves a half-updated best.
-                best[:] = [torch.where(mask.view((-1,) + (1,) * (p.dim() - 1)), p, b)
-                           for b, p in zip(best, params)]
-        stale = active & (epoch - best_epoch >= config.patience) & (epoch > 0)
-        return stale
+                self.best[:] = [torch.where(mask.view((-1,) + (1,) * (p.dim() - 1)), p, b)
+                                for b, p in zip(self.best, self.params)]
+        stale = self.active & (epoch - self.best_epoch >= cfg.patience) & (epoch > 0)
+        self.stop_reason[stale] = "patience"
+        self.stop_epoch[stale] = epoch
+        self.active &= ~stale
 
-    validate(0)
-    bar = None
-    if config.progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=config.max_epochs, desc=f"training {P} policies", unit="epoch")
+    def stop_active(self, reason):
+        self.stop_reason[self.active] = reason
 
-    epoch = 0
-    try:
-        while epoch < config.max_epochs and active.any():
-            epoch += 1
-            idx = np.flatnonzero(active)
-            Pa = len(idx)
-            layers, ok = policy.layers()
-            theta = flatten_layers(layers)
-            x0, ey, eu = _draw(plant, [train_rngs[p] for p in idx], B, T, sigma)
-            pidx = np.repeat(idx, B)
-            Y, U, _ = sim.closed_loop(x0, theta, T, pidx, ey, eu)
-            err = _errors(Y, targets[pidx], delay).reshape(Pa, B)
-            rewards = torch.from_numpy(-err)
+    # -------------------------------------------------------------- results
+    def results(self):
+        """Load the best parameters into the policy and return one TrainResult per policy."""
+        with torch.no_grad():
+            for b, p in zip(self.best, self.params):
+                p.copy_(b)
+        names = list(self.policy.params)
+        k = self.n_val_done
+        out = []
+        for p in range(self.P):
+            n, checks = int(self.stop_epoch[p]), ~np.isnan(self.val_error[p, :k])
+            out.append(TrainResult(
+                params={name: self.policy.params[name][p].detach().numpy().copy()
+                        for name in names},
+                best_validation_error=float(self.best_err[p]), best_epoch=int(self.best_epoch[p]),
+                stop_epoch=n, stop_reason=str(self.stop_reason[p]),
+                n_skipped=int(self.n_skipped[p]),
+                history={"epoch": np.arange(1, n + 1, dtype=np.int64),
+                         "mean_reward": self.hist_reward[p, :n].copy(),
+                         "wall_time": self.hist_time[:n].copy(),
+                         "validation_epoch": self.val_epoch[:k][checks].copy(),
+                         "validation_error": self.val_error[p, :k][checks].copy()}))
+        return out
 
-            sel = torch.from_numpy(idx)
-            layers_a = [(W[sel], b[sel]) for W, b in layers]
-            loss = policy_gradient_loss(layers_a, torch.from_numpy(Y).view(Pa, B, T, -1),
-                                        torch.from_numpy(U).view(Pa, B, T - 1, -1), rewards,
-                                        sigma_t, config.gamma)
-            opt.zero_grad()
-            loss.sum().backward()
-            finite = torch.isfinite(loss)
-            for p in params:
-                g = p.grad
-                if g is not None:
-                    finite = finite & torch.isfinite(g[sel].reshape(Pa, -1)).all(1)
-            step_ok = finite & ok[sel]
-            mask = torch.zeros(P, dtype=torch.bool)
-            mask[sel] = step_ok
-            opt.step(mask)
-            n_skipped[idx] += (~step_ok).numpy()
 
-            hist_time[epoch - 1] = time.perf_counter() - t_start
-            mean_r = rewards.mean(1).numpy()
-            hist_reward[idx, epoch - 1] = mean_r
-
-            if epoch % config.eval_every == 0 or epoch == config.max_epochs:
-                stale = validate(epoch)
-                stop_reason[stale] = "patience"
-                stop_epoch[stale] = epoch
-                active &= ~stale
-            stop_epoch[active] = epoch
-
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(active=int(active.sum()), best_val=float(np.min(best_err)))
-            if callback is not None:
-                info = {"epoch": epoch, "active": active.copy(), "mean_reward": mean_r,
-                        "best_validation_error": best_err.copy(), "n_skipped": n_skipped.copy()}
-                if callback(info):
-                    stop_reason[active] = "callback"
-                    break
-    except KeyboardInterrupt:
-        # Long jobs lose nothing: keep the best parameters found so far.
-        warnings.warn(f"training interrupted at epoch {epoch}; returning the best parameters so far",
-                      RuntimeWarning, stacklevel=2)
-        stop_reason[active] = "interrupted"
-    if bar is not None:
-        bar.close()
-
-    with torch.no_grad():
-        for b, p in zip(best, params):
-            p.copy_(b)
-    names = list(policy.params)
-    results = []
-    for p in range(P):
-        n, checks = int(stop_epoch[p]), ~np.isnan(val_error[p, :n_val_done])
-        results.append(TrainResult(
-            params={k: policy.params[k][p].detach().numpy().copy() for k in names},
-            best_validation_error=float(best_err[p]), best_epoch=int(best_epoch[p]),
-            stop_epoch=int(stop_epoch[p]), stop_reason=str(stop_reason[p]),
-            n_skipped=int(n_skipped[p]),
-            history={"epoch": np.arange(1, n + 1, dtype=np.int64),
-                     "mean_reward": hist_reward[p, :n].copy(),
-                     "wall_time": hist_time[:n].copy(),
-                     "validation_epoch": val_epoch[:n_val_done][checks].copy(),
-                     "validation_error": val_error[p, :n_val_done][checks].copy()}))
-    return results
+def _scatter(g, sel, P):
+    """A ``(P, ...)`` gradient that is `g` at rows `sel` and zero elsewhere."""
+    full = g.new_zeros((P,) + tuple(g.shape[1:]))
+    full[sel] = g
+    return full

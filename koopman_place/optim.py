@@ -40,21 +40,38 @@ class BatchedAdam:
         self.steps = torch.zeros(P, dtype=torch.float64)
 
     @torch.no_grad()
-    def step(self, mask):
-        """Apply one step to the policies where `mask` (bool, shape (P,)) is True."""
+    def flat_grad(self):
+        """The gradients of all parameters as one ``(P, n_params)`` tensor (zero where None)."""
         P = self.m.shape[0]
-        g = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(P, -1)
-                       for p in self.params], dim=1)
+        return torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(P, -1)
+                          for p in self.params], dim=1)
+
+    @torch.no_grad()
+    def step(self, mask, grad=None):
+        """Apply one step to the policies where `mask` (bool, shape (P,)) is True.
+
+        `grad` is :meth:`flat_grad` if the caller has it already (the trainer
+        checks it for finiteness first); by default it is formed here.
+        """
+        P = self.m.shape[0]
+        g = self.flat_grad() if grad is None else grad
         mk = mask.view(P, 1)
         self.steps += mask.to(torch.float64)
         s = torch.clamp(self.steps, min=1.0).view(P, 1)
         bc1 = 1 - self.beta1 ** s
         bc2 = 1 - self.beta2 ** s
-        g = torch.where(mk, g, torch.zeros((), dtype=g.dtype))
-        self.m = torch.where(mk, self.m * self.beta1 + g * (1 - self.beta1), self.m)
-        self.v = torch.where(mk, self.v * self.beta2 + g * g * (1 - self.beta2), self.v)
-        denom = (self.v.sqrt() / bc2.sqrt()) + self.eps
-        update = torch.where(mk, (self.lr / bc1) * self.m / denom, torch.zeros((), dtype=g.dtype))
+        if bool(mask.all()):
+            # The masked formula below with every entry selected, minus the selections.
+            self.m = self.m * self.beta1 + g * (1 - self.beta1)
+            self.v = self.v * self.beta2 + g * g * (1 - self.beta2)
+            update = (self.lr / bc1) * self.m / ((self.v.sqrt() / bc2.sqrt()) + self.eps)
+        else:
+            zero = torch.zeros((), dtype=g.dtype)
+            g = torch.where(mk, g, zero)
+            self.m = torch.where(mk, self.m * self.beta1 + g * (1 - self.beta1), self.m)
+            self.v = torch.where(mk, self.v * self.beta2 + g * g * (1 - self.beta2), self.v)
+            denom = (self.v.sqrt() / bc2.sqrt()) + self.eps
+            update = torch.where(mk, (self.lr / bc1) * self.m / denom, zero)
         parts = torch.split(update, self._sizes, dim=1)
         torch._foreach_sub_(self.params, [u.reshape(p.shape) for u, p in zip(parts, self.params)])
 

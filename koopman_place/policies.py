@@ -10,8 +10,8 @@ torch evaluates for the log-probabilities, so both use one definition.
 import numpy as np
 import torch
 
-from ._validation import check_pole_batch
-from .acker import acker
+from ._validation import _poly_from_canonical, check_pole_batch
+from .acker import _acker_unchecked, acker
 from .nn import batch_of_two, flatten_layers, mlp_forward
 
 __all__ = ["PolicyBatch", "KoopmanPolicy", "MLPPolicy"]
@@ -128,6 +128,8 @@ class KoopmanPolicy(PolicyBatch):
         poles = check_pole_batch(np.broadcast_to(np.asarray(poles, dtype=complex), (P, K)), n=K)
         self.poles = poles
         self._poles_t = torch.as_tensor(poles)
+        # The poles are constants: validated once here, not at every step.
+        self._betas = torch.from_numpy(_poly_from_canonical(poles))
         self.max_cond = float(max_cond)
         self.n_psi_layers = len(psi_layers)
 
@@ -157,12 +159,11 @@ class KoopmanPolicy(PolicyBatch):
         return tuple(sizes) + (self.params["B"].shape[2],)
 
     def layers(self):
-        A, B, W, b, poles = (self.params["A"], self.params["B"], *self.psi_layers()[-1],
-                             self._poles_t)
+        A, B, (W, b), betas = self.params["A"], self.params["B"], self.psi_layers()[-1], self._betas
         single = A.shape[0] == 1
         if single:
-            A, B, W, b, poles = batch_of_two(A, B, W, b, poles)
-        F, cond = acker(A, B, poles, max_cond=self.max_cond, safe=True)
+            A, B, W, b, betas = batch_of_two(A, B, W, b, betas)
+        F, cond = _acker_unchecked(A, B, betas, self.max_cond, A.shape[:1])
         # u = -F (W h + b): the gain folds into the encoder's output layer.
         last = (-(F @ W), -(F @ b.unsqueeze(-1)).squeeze(-1))
         if single:
