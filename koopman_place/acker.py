@@ -183,6 +183,159 @@ def _acker_unchecked(A, B, betas, max_cond, batch):
     return F, cond
 
 
+def _acker_forward(A, B, betas, max_cond):
+    """:func:`_acker_unchecked` for same-batch inputs, plus what :func:`_acker_backward` needs.
+
+    Forward values are bit-identical to :func:`_acker_unchecked`. Returns
+    ``(F, cond, saved)``; no autograd graph is recorded by the caller's
+    choice (the trainer runs it under ``torch.no_grad``).
+    """
+    K = A.shape[-1]
+    eye = _eye(K)
+    cols = [B]
+    for _ in range(K - 1):
+        cols.append(A @ cols[-1])
+    ctrb = torch.cat(cols, dim=-1)
+    horner = [A + betas[..., 1, None, None] * eye]
+    for k in range(2, K + 1):
+        horner.append(horner[-1] @ A + betas[..., k, None, None] * eye)
+    cond, finite = _ctrb_cond(ctrb, horner[-1])
+    mask = (finite & (cond <= max_cond) & (cond < _COND_LIMIT))[..., None, None]
+    ctrb = torch.where(mask, ctrb, eye)
+    delta = torch.where(mask, horner[-1], _ZERO)
+    z, info = torch.linalg.solve_ex(ctrb.mT, _unit_column(K))
+    good = mask & (info == 0)[..., None, None]
+    F = torch.where(good, z.mT @ delta, _ZERO)
+    cond = torch.where(finite, cond, torch.inf)
+    return F, cond, (A, ctrb, delta, z, mask, good, *cols[:-1], *horner[:-1])
+
+
+def _acker_backward(saved, gF):
+    """Gradients ``(dA, dB)`` of ``sum(gF * F)`` for the F of :func:`_acker_forward`."""
+    A, ctrb, delta, z, mask, good, *rest = saved
+    K = A.shape[-1]
+    cols, horner = rest[:K - 1], rest[K - 1:]
+    gF = torch.where(good, gF, _ZERO)
+    # F = z^T Delta, and C^T z = e_K gives dC = -z (C^-1 dz)^T.
+    g_delta = torch.where(mask, z @ gF, _ZERO)
+    w, _ = torch.linalg.solve_ex(ctrb, delta @ gF.mT)
+    g_ctrb = torch.where(mask, -(z @ w.mT), _ZERO)
+    AT = A.mT
+    # Horner: D_k = D_(k-1) A + beta_k I.
+    gA = torch.zeros_like(A)
+    g = g_delta
+    for k in range(K, 1, -1):
+        gA = gA + horner[k - 2].mT @ g
+        g = g @ AT
+    gA = gA + g
+    # Krylov columns: c_i = A c_(i-1), c_0 = B.
+    gc = g_ctrb[..., K - 1:K]
+    for i in range(K - 1, 0, -1):
+        gA = gA + gc @ cols[i - 1].mT
+        gc = g_ctrb[..., i - 1:i] + AT @ gc
+    return gA, gc
+
+
+def _acker2_forward(A, B, betas, max_cond):
+    """K = 2 Ackermann gains in closed form, elementwise over a batch, in numpy.
+
+    The trainer's case. `A` ``(P, 2, 2)``, `B` ``(P, 2, 1)``, `betas`
+    ``(P, 3)`` float64 arrays. ``F = e_2^T C^-1 Delta(A)`` with the 2 x 2
+    inverse written out, and ``cond`` as in :func:`_cond_2x2`; they agree
+    with :func:`acker` to rounding. Every operation is elementwise, so a
+    policy's gain does not depend on the batch it is computed in (no
+    batch-of-two detour), and a few dozen numpy operations on ``(P,)``
+    arrays cost less than the tensor kernels on 2 x 2 matrices.
+
+    Returns ``(F (P, 1, 2), cond (P,), saved)``; where the pair is rejected
+    (as in the safe mode of :func:`acker`) ``F`` is zero.
+    """
+    a00, a01, a10, a11 = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
+    b0, b1 = B[:, 0, 0], B[:, 1, 0]
+    beta1, beta2 = betas[:, 1], betas[:, 2]
+    with np.errstate(all="ignore"):
+        c01 = a00 * b0 + a01 * b1
+        c11 = a10 * b0 + a11 * b1
+        det = b0 * c11 - c01 * b1
+        d00 = a00 * a00 + a01 * a10 + beta1 * a00 + beta2
+        d01 = a00 * a01 + a01 * a11 + beta1 * a01
+        d10 = a10 * a00 + a11 * a10 + beta1 * a10
+        d11 = a10 * a01 + a11 * a11 + beta1 * a11 + beta2
+        finite = np.isfinite(c01) & np.isfinite(c11) & np.isfinite(d00) & np.isfinite(d01) \
+            & np.isfinite(d10) & np.isfinite(d11)
+        n0, n1 = np.hypot(b0, b1), np.hypot(c01, c11)
+        # |det| of the column-normalised C, the product of its singular values.
+        dn = np.abs((b0 / n0) * (c11 / n1) - (c01 / n1) * (b1 / n0))
+        cond = np.where(dn > 0, (1 + np.sqrt(np.maximum(1 - dn * dn, 0))) / dn, np.inf)
+        cond = np.where(finite & (n0 > 0) & (n1 > 0), cond, np.inf)
+        ok = (cond <= max_cond) & (cond < _COND_LIMIT) & (det != 0)
+        z0 = np.where(ok, -b1 / det, 0.0)
+        z1 = np.where(ok, b0 / det, 0.0)
+        F0 = np.where(ok, z0 * d00 + z1 * d10, 0.0)
+        F1 = np.where(ok, z0 * d01 + z1 * d11, 0.0)
+    F = np.stack([F0, F1], axis=-1)[:, None, :]
+    saved = (a00, a01, a10, a11, b0, b1, beta1, c01, c11, det, d00, d01, d10, d11, z0, z1, ok)
+    return F, cond, saved
+
+
+def _acker2_backward(saved, gF):
+    """Gradients ``(dA (P, 2, 2), dB (P, 2, 1))`` of ``sum(gF * F)`` for :func:`_acker2_forward`."""
+    a00, a01, a10, a11, b0, b1, beta1, c01, c11, det, d00, d01, d10, d11, z0, z1, ok = saved
+    g0 = np.where(ok, gF[:, 0, 0], 0.0)
+    g1 = np.where(ok, gF[:, 0, 1], 0.0)
+    safe_det = np.where(ok, det, 1.0)
+    # F_j = z0 d0j + z1 d1j
+    gz0 = g0 * d00 + g1 * d01
+    gz1 = g0 * d10 + g1 * d11
+    gd00, gd01, gd10, gd11 = z0 * g0, z0 * g1, z1 * g0, z1 * g1
+    # z = (-b1, b0) / det, det = b0 c11 - c01 b1
+    gdet = -(gz0 * z0 + gz1 * z1) / safe_det
+    gb1 = -gz0 / safe_det - gdet * c01
+    gb0 = gz1 / safe_det + gdet * c11
+    gc11 = gdet * b0
+    gc01 = -gdet * b1
+    # c01 = a00 b0 + a01 b1, c11 = a10 b0 + a11 b1
+    gb0 = gb0 + gc01 * a00 + gc11 * a10
+    gb1 = gb1 + gc01 * a01 + gc11 * a11
+    trace = a00 + a11 + beta1
+    ga00 = gc01 * b0 + gd00 * (2 * a00 + beta1) + gd01 * a01 + gd10 * a10
+    ga01 = gc01 * b1 + gd00 * a10 + gd01 * trace + gd11 * a10
+    ga10 = gc11 * b0 + gd00 * a01 + gd10 * trace + gd11 * a01
+    ga11 = gc11 * b1 + gd01 * a01 + gd10 * a10 + gd11 * (2 * a11 + beta1)
+    gA = np.stack([ga00, ga01, ga10, ga11], axis=-1).reshape(-1, 2, 2)
+    gB = np.stack([gb0, gb1], axis=-1)[:, :, None]
+    return gA, gB
+
+
+class _AckerFast(torch.autograd.Function):
+    """:func:`_acker_forward` as one autograd node with the hand-written :func:`_acker_backward`.
+
+    The trainer differentiates the gain at every step, and for K = 2 the
+    autograd graph of the formula (some twenty nodes on 2 x 2 matrices)
+    costs far more than its arithmetic. Forward values are bit-identical to
+    :func:`_acker_unchecked`; gradients agree with its autograd to rounding.
+    Inputs share one batch shape (no broadcasting); first-order only.
+    """
+
+    @staticmethod
+    def forward(ctx, A, B, betas, max_cond):
+        F, cond, saved = _acker_forward(A, B, betas, max_cond)
+        ctx.save_for_backward(*saved)
+        ctx.mark_non_differentiable(cond)
+        return F, cond
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, gF, _gcond):
+        gA, gB = _acker_backward(ctx.saved_tensors, gF)
+        return gA, gB, None, None
+
+
+def _acker_fast(A, B, betas, max_cond):
+    """``(F, cond)`` of :func:`acker`'s safe mode for same-batch float64 `A`, `B`, `betas`."""
+    return _AckerFast.apply(A, B, betas, max_cond)
+
+
 _ZERO = torch.zeros((), dtype=torch.float64)
 _EYES = {}
 _UNITS = {}

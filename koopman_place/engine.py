@@ -488,28 +488,20 @@ class _TrainState:
         batch = self._active_batch()
         idx, sel = batch["idx"], batch["sel"]
         Pa = len(idx)
-        layers, ok = self.policy.layers()
+        layers, ok, backward = self.policy._training_layers()
         x0, ey, eu = _draw(self.plant, [self.train_rngs[p] for p in idx], B, T, self.sigma)
         Y, U, _ = self.sim.closed_loop(x0, flatten_layers(layers), T, batch["pidx"], ey, eu)
         rewards = torch.from_numpy(-_errors(Y, batch["targets"], cfg.delay).reshape(Pa, B))
 
-        detached = [(W.detach(), b.detach()) for W, b in layers]
         if not batch["all"]:
-            detached = [(W[sel], b[sel]) for W, b in detached]
+            layers = [(W[sel], b[sel]) for W, b in layers]
         loss, grads = _policy_gradient_grads(
-            detached, torch.from_numpy(Y).view(Pa, B, T, -1),
+            layers, torch.from_numpy(Y).view(Pa, B, T, -1),
             torch.from_numpy(U).view(Pa, B, T - 1, -1), rewards, self.sigma_t, self.discount)
         if not batch["all"]:
             grads = [(_scatter(dW, sel, P), _scatter(db, sel, P)) for dW, db in grads]
         self.opt.zero_grad()
-        outputs, grad_out = [], []
-        for (W, b), (dW, db) in zip(layers, grads):
-            for t, g in ((W, dW), (b, db)):
-                if t.requires_grad:
-                    outputs.append(t)
-                    grad_out.append(g)
-        # The rest of the chain (the Ackermann gain of a Koopman policy, say) by autograd.
-        torch.autograd.backward(outputs, grad_out)
+        backward(grads)
         flat = self.opt.flat_grad()
         finite = torch.isfinite(loss) & torch.isfinite(flat[sel] if not batch["all"] else flat).all(1)
         step_ok = finite & (ok if batch["all"] else ok[sel])

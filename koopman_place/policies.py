@@ -11,7 +11,8 @@ import numpy as np
 import torch
 
 from ._validation import _poly_from_canonical, check_pole_batch
-from .acker import _acker_unchecked, acker
+from .acker import (_acker2_backward, _acker2_forward, _acker_backward, _acker_fast,
+                    _acker_forward, acker)
 from .nn import batch_of_two, flatten_layers, mlp_forward
 
 __all__ = ["PolicyBatch", "KoopmanPolicy", "MLPPolicy"]
@@ -66,6 +67,26 @@ class PolicyBatch:
         with torch.no_grad():
             layers, _ = self.layers()
         return flatten_layers(layers)
+
+    def _training_layers(self):
+        """Detached layers, ``ok``, and ``backward(grads)`` that sets the parameters' ``.grad``.
+
+        The trainer's path: it differentiates the loss in the layers by hand
+        and hands the layer gradients to `backward`, which carries them to
+        the parameters. This default runs autograd through :meth:`layers`;
+        subclasses may chain by hand, with the same numbers.
+        """
+        layers, ok = self.layers()
+
+        def backward(grads):
+            outputs, grad_out = [], []
+            for (W, b), (dW, db) in zip(layers, grads):
+                for t, g in ((W, dW), (b, db)):
+                    if t.requires_grad:
+                        outputs.append(t)
+                        grad_out.append(g)
+            torch.autograd.backward(outputs, grad_out)
+        return [(W.detach(), b.detach()) for W, b in layers], ok, backward
 
     def _extra_state(self):
         return {}
@@ -163,13 +184,88 @@ class KoopmanPolicy(PolicyBatch):
         single = A.shape[0] == 1
         if single:
             A, B, W, b, betas = batch_of_two(A, B, W, b, betas)
-        F, cond = _acker_unchecked(A, B, betas, self.max_cond, A.shape[:1])
+        F, cond = _acker_fast(A, B, betas, self.max_cond)
         # u = -F (W h + b): the gain folds into the encoder's output layer.
         last = (-(F @ W), -(F @ b.unsqueeze(-1)).squeeze(-1))
         if single:
             last, cond = (last[0][:1], last[1][:1]), cond[:1]
         ok = torch.isfinite(cond) & (cond <= self.max_cond)
         return self.psi_layers()[:-1] + [last], ok
+
+    def _training_layers(self):
+        if type(self).layers is not KoopmanPolicy.layers:
+            return super()._training_layers()
+        if self.K == 2:
+            return self._training_layers_k2()
+        # layers() with the chain rule written out: the same operations, so
+        # the same numbers, without an autograd graph of small-matrix nodes.
+        with torch.no_grad():
+            A, B, (W, b), betas = (self.params["A"].detach(), self.params["B"].detach(),
+                                   self.psi_layers()[-1], self._betas)
+            W, b = W.detach(), b.detach()
+            single = A.shape[0] == 1
+            if single:
+                A, B, W, b, betas = batch_of_two(A, B, W, b, betas)
+            F, cond, saved = _acker_forward(A, B, betas, self.max_cond)
+            last = (-(F @ W), -(F @ b.unsqueeze(-1)).squeeze(-1))
+            if single:
+                last, cond = (last[0][:1], last[1][:1]), cond[:1]
+            ok = torch.isfinite(cond) & (cond <= self.max_cond)
+        psi = [(Wi.detach(), bi.detach()) for Wi, bi in self.psi_layers()[:-1]]
+
+        def backward(grads):
+            with torch.no_grad():
+                gW, gb = grads[-1]
+                if single:
+                    gW, gb = _pad_to_two(gW), _pad_to_two(gb)
+                # last = -(F W), -(F b)
+                gW, gb = -gW, -gb.unsqueeze(-1)
+                gF = gW @ W.mT + gb @ b.unsqueeze(-1).mT
+                g_last = (F.mT @ gW, (F.mT @ gb).squeeze(-1))
+                gA, gB = _acker_backward(saved, gF)
+                if single:
+                    g_last, gA, gB = (g_last[0][:1], g_last[1][:1]), gA[:1], gB[:1]
+                for i, (dW, db) in enumerate(list(grads[:-1]) + [g_last]):
+                    self.params[f"psi.{i}.weight"].grad = dW
+                    self.params[f"psi.{i}.bias"].grad = db
+                self.params["A"].grad, self.params["B"].grad = gA, gB
+        return psi + [last], ok, backward
+
+    def _training_layers_k2(self):
+        """:meth:`_training_layers` for K = 2: gain, fold and their chain rule elementwise in numpy.
+
+        Elementwise arithmetic needs no batch-of-two detour to be independent
+        of the batch, and on ``(P,)`` arrays it costs a fraction of the
+        tensor kernels on stacks of 2 x 2 matrices.
+        """
+        A, B = self.params["A"].detach().numpy(), self.params["B"].detach().numpy()
+        Wt, bt = self.psi_layers()[-1]
+        W, b = Wt.detach().numpy(), bt.detach().numpy()
+        F, cond, saved = _acker2_forward(A, B, self._betas.numpy(), self.max_cond)
+        F0, F1 = F[:, 0, 0, None], F[:, 0, 1, None]
+        # u = -F (W h + b): the gain folds into the encoder's output layer.
+        W_last = -(F0 * W[:, 0] + F1 * W[:, 1])[:, None, :]
+        b_last = -(F0[:, 0] * b[:, 0] + F1[:, 0] * b[:, 1])[:, None]
+        ok = torch.from_numpy(np.isfinite(cond) & (cond <= self.max_cond))
+        psi = [(Wi.detach(), bi.detach()) for Wi, bi in self.psi_layers()[:-1]]
+
+        def backward(grads):
+            gw = -grads[-1][0].numpy()[:, 0, :]
+            gc = -grads[-1][1].numpy()[:, 0]
+            gF = np.stack([(gw * W[:, 0]).sum(-1) + gc * b[:, 0],
+                           (gw * W[:, 1]).sum(-1) + gc * b[:, 1]], axis=-1)[:, None, :]
+            gW = np.stack([F0 * gw, F1 * gw], axis=1)
+            gb = np.concatenate([F0 * gc[:, None], F1 * gc[:, None]], axis=1)
+            gA, gB = _acker2_backward(saved, gF)
+            n = self.n_psi_layers
+            for i, (dW, db) in enumerate(grads[:-1]):
+                self.params[f"psi.{i}.weight"].grad = dW
+                self.params[f"psi.{i}.bias"].grad = db
+            self.params[f"psi.{n - 1}.weight"].grad = torch.from_numpy(gW)
+            self.params[f"psi.{n - 1}.bias"].grad = torch.from_numpy(gb)
+            self.params["A"].grad = torch.from_numpy(gA)
+            self.params["B"].grad = torch.from_numpy(gB)
+        return psi + [(torch.from_numpy(W_last), torch.from_numpy(b_last))], ok, backward
 
     def _extra_state(self):
         return {"poles": self.poles.copy(), "max_cond": self.max_cond,
@@ -206,8 +302,24 @@ class MLPPolicy(PolicyBatch):
     def layers(self):
         return self._layers(), torch.ones(self.n_policies, dtype=torch.bool)
 
+    def _training_layers(self):
+        if type(self).layers is not MLPPolicy.layers:
+            return super()._training_layers()
+
+        def backward(grads):
+            for i, (dW, db) in enumerate(grads):
+                self.params[f"{i}.weight"].grad = dW
+                self.params[f"{i}.bias"].grad = db
+        return ([(W.detach(), b.detach()) for W, b in self._layers()],
+                torch.ones(self.n_policies, dtype=torch.bool), backward)
+
     def _extra_state(self):
         return {"n_layers": self.n_layers}
+
+
+def _pad_to_two(g):
+    """A gradient of a batch of one, as that of the batch of two it was computed in."""
+    return torch.cat([g, torch.zeros_like(g)])
 
 
 def policy_from_state(state):
