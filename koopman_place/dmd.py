@@ -120,13 +120,15 @@ def _hankel_dmd_eigvals_unsorted(Yt, delay, rank):
     n_cols = T - delay
     rows = D * delay
     # Row i of Ht is (y_i, ..., y_{i+tau}) flattened time-major: Ht = H^T. For a
-    # contiguous Y this is a view with overlapping strides, not a copy.
+    # contiguous Y this is a view with overlapping strides; materialising it
+    # costs less than the batched GEMM's slow path for such a view, with
+    # bit-identical products.
     # DMD eigenvalues are invariant to scaling a run; scaling each run to a
     # unit maximum keeps its Gram matrix clear of underflow and overflow.
     scale = Yt.abs().amax(dim=(-2, -1), keepdim=True)
     Yt = Yt / torch.where(scale > 0, scale, torch.ones((), dtype=torch.float64))
     Ht = Yt.unfold(-2, delay + 1, 1).transpose(-1, -2).reshape(
-        batch + (n_cols, D * (delay + 1)))
+        batch + (n_cols, D * (delay + 1))).contiguous()
     # One Gram matrix of the full Hankel matrix holds both H1 H1^T (top-left
     # block) and H2 H1^T (rows shifted by one sample, D rows).
     G = Ht.mT @ Ht

@@ -184,6 +184,8 @@ def _draw(plant, rngs, n_runs, T, sigma=None):
         ey.append(plant.measurement_noise(rng, n_runs, T))
         if sigma is not None:
             eu.append(sigma * rng.standard_normal((n_runs, T - 1, plant.n_inputs)))
+    if len(rngs) == 1:
+        return x0[0], ey[0], (eu[0] if sigma is not None else None)
     cat = np.concatenate
     return cat(x0), cat(ey), (cat(eu) if sigma is not None else None)
 
@@ -344,7 +346,9 @@ def _policy_gradient_grads(layers, Y, U, rewards, sigma, discount):
         h = hs[i]
         grads.append((torch.bmm(h.mT, g).mT, g.sum(1)))
         if i > 0:
-            g = torch.where(h > 0, torch.bmm(g, W), torch.zeros((), dtype=g.dtype))
+            # With one output the product is an outer product, exact either way.
+            g = g * W if g.shape[-1] == 1 else torch.bmm(g, W)
+            g = torch.ops.aten.threshold_backward(g, h, 0)
     grads = grads[::-1]
     if single:
         grads = [(dW[:1], db[:1]) for dW, db in grads]

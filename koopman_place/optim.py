@@ -1,5 +1,6 @@
 """Adam over stacked parameters of many independent models, with a per-model update mask."""
 
+import numpy as np
 import torch
 
 __all__ = ["BatchedAdam"]
@@ -34,10 +35,11 @@ class BatchedAdam:
         P = self.params[0].shape[0]
         self._sizes = [p[0].numel() for p in self.params]
         n = sum(self._sizes)
-        dtype = self.params[0].dtype
-        self.m = torch.zeros(P, n, dtype=dtype)
-        self.v = torch.zeros(P, n, dtype=dtype)
-        self.steps = torch.zeros(P, dtype=torch.float64)
+        # The moments live in numpy: for the small models here a step is
+        # dominated by per-operation overhead, which numpy keeps lower.
+        self.m = np.zeros((P, n))
+        self.v = np.zeros((P, n))
+        self.steps = np.zeros(P)
 
     @torch.no_grad()
     def flat_grad(self):
@@ -53,27 +55,28 @@ class BatchedAdam:
         `grad` is :meth:`flat_grad` if the caller has it already (the trainer
         checks it for finiteness first); by default it is formed here.
         """
-        P = self.m.shape[0]
-        g = self.flat_grad() if grad is None else grad
-        mk = mask.view(P, 1)
-        self.steps += mask.to(torch.float64)
-        s = torch.clamp(self.steps, min=1.0).view(P, 1)
+        g = (self.flat_grad() if grad is None else grad).to(torch.float64).numpy()
+        mask = mask.numpy() if torch.is_tensor(mask) else np.asarray(mask, dtype=bool)
+        self.steps += mask
+        s = np.maximum(self.steps, 1.0)[:, None]
         bc1 = 1 - self.beta1 ** s
         bc2 = 1 - self.beta2 ** s
-        if bool(mask.all()):
-            # The masked formula below with every entry selected, minus the selections.
-            self.m = self.m * self.beta1 + g * (1 - self.beta1)
-            self.v = self.v * self.beta2 + g * g * (1 - self.beta2)
-            update = (self.lr / bc1) * self.m / ((self.v.sqrt() / bc2.sqrt()) + self.eps)
+        # Non-finite gradients only reach masked-out rows, which are discarded below.
+        with np.errstate(invalid="ignore", over="ignore"):
+            m = self.m * self.beta1 + g * (1 - self.beta1)
+            v = self.v * self.beta2 + g * g * (1 - self.beta2)
+            update = (self.lr / bc1) * m / (np.sqrt(v) / np.sqrt(bc2) + self.eps)
+        if mask.all():
+            self.m, self.v = m, v
         else:
-            zero = torch.zeros((), dtype=g.dtype)
-            g = torch.where(mk, g, zero)
-            self.m = torch.where(mk, self.m * self.beta1 + g * (1 - self.beta1), self.m)
-            self.v = torch.where(mk, self.v * self.beta2 + g * g * (1 - self.beta2), self.v)
-            denom = (self.v.sqrt() / bc2.sqrt()) + self.eps
-            update = torch.where(mk, (self.lr / bc1) * self.m / denom, zero)
-        parts = torch.split(update, self._sizes, dim=1)
-        torch._foreach_sub_(self.params, [u.reshape(p.shape) for u, p in zip(parts, self.params)])
+            # A masked-out policy keeps its moments and parameters exactly.
+            mk = mask[:, None]
+            self.m = np.where(mk, m, self.m)
+            self.v = np.where(mk, v, self.v)
+            update = np.where(mk, update, 0.0)
+        parts = torch.split(torch.from_numpy(update), self._sizes, dim=1)
+        torch._foreach_sub_(self.params, [u.reshape(p.shape).to(p.dtype)
+                                          for u, p in zip(parts, self.params)])
 
     def zero_grad(self):
         for p in self.params:
