@@ -29,9 +29,10 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-import systems  # noqa: E402
-from bench_engine import POLES, _koopman, _TorchPolicy, reference_epoch  # noqa: E402
-from koopman_place.engine import TrainConfig, train_policy_gradient  # noqa: E402
+from bench_engine import POLES, _koopman, _TorchPolicy, reference_epoch
+
+import systems
+from koopman_place.engine import TrainConfig, train_policy_gradient
 
 
 def engine_epochs(plant, n_epochs, seed=0):

@@ -4,9 +4,13 @@ This is Algorithm 1 of Iwata & Kawahara, run for ``P`` independent policies
 at once. One epoch is, for every policy still training: ``batch_size``
 closed-loop runs with Gaussian exploration (all runs of all policies in one
 compiled call, :class:`~koopman_place.simulator.FastSimulator`), the reward
-of each run from Hankel DMD (one batched SVD), the REINFORCE loss from the
-log-probabilities of all recorded ``(y_t, u_t)`` (one vectorised torch
-call), and a masked, batched Adam step. Every ``eval_every`` epochs the
+of each run from Hankel DMD (one batched eigendecomposition), the REINFORCE
+loss from the log-probabilities of all recorded ``(y_t, u_t)`` and its
+gradient (written out by hand, :func:`_policy_gradient_grads`, and carried
+to the parameters by the policy's own chain rule), and a masked, batched
+Adam step. Inside the loop nothing is re-validated: inputs are checked once
+per call, and the unchecked paths of :mod:`~koopman_place.dmd` and
+:mod:`~koopman_place.acker` do the work. Every ``eval_every`` epochs the
 deterministic policies run on a fixed validation set; the best parameters
 are kept and a policy stops after ``patience`` epochs without improvement.
 """
@@ -21,8 +25,12 @@ import numpy as np
 import torch
 
 from ._validation import check_pole_batch
-from .dmd import (_eigenvalue_error_unchecked, _hankel_dmd_eigvals_unsorted, eigenvalue_error,
-                  hankel_dmd_eigvals)
+from .dmd import (
+    _eigenvalue_error_unchecked,
+    _hankel_dmd_eigvals_unsorted,
+    eigenvalue_error,
+    hankel_dmd_eigvals,
+)
 from .nn import batch_of_two, flatten_layers, mlp_forward
 from .optim import BatchedAdam
 from .simulator import fast_simulator
@@ -439,7 +447,7 @@ class _TrainState:
     def __init__(self, plant, policy, targets, seeds, config):
         P = policy.n_policies
         self.plant, self.policy, self.config, self.P = plant, policy, config, P
-        B, T = config.batch_size, config.T
+        T = config.T
         K, D = targets.shape[-1], plant.n_outputs
         if K > min(D * config.delay, T - config.delay):
             raise ValueError(f"{K} target poles exceed min(D * delay, T - delay) = "

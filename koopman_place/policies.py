@@ -11,8 +11,14 @@ import numpy as np
 import torch
 
 from ._validation import _poly_from_canonical, check_pole_batch
-from .acker import (_acker2_backward, _acker2_forward, _acker_backward, _acker_fast,
-                    _acker_forward, acker)
+from .acker import (
+    _acker2_backward,
+    _acker2_forward,
+    _acker_backward,
+    _acker_fast,
+    _acker_forward,
+    acker,
+)
 from .nn import batch_of_two, flatten_layers, mlp_forward
 
 __all__ = ["PolicyBatch", "KoopmanPolicy", "MLPPolicy"]

@@ -8,8 +8,13 @@ import systems
 from koopman_place._validation import _poly_from_canonical, check_pole_batch
 from koopman_place.acker import _acker2_backward, _acker2_forward, _acker_fast, acker
 from koopman_place.dmd import eigenvalue_error, hankel_dmd_eigvals
-from koopman_place.engine import (TrainConfig, _errors, _policy_gradient_grads,
-                                  policy_gradient_loss, train_policy_gradient)
+from koopman_place.engine import (
+    TrainConfig,
+    _errors,
+    _policy_gradient_grads,
+    policy_gradient_loss,
+    train_policy_gradient,
+)
 from koopman_place.nn import mlp_init
 from koopman_place.policies import KoopmanPolicy, MLPPolicy
 
