@@ -101,20 +101,36 @@ def hankel_dmd_eigvals(Y, delay=5, rank=2):
     if not np.isfinite(Yt.numpy()).all():
         raise ValueError(f"Y must be finite, found {int((~torch.isfinite(Yt)).sum())} "
                          f"non-finite entries")
-    batch = Yt.shape[:-2]
     if Yt.numel() == 0:
-        out = torch.zeros(batch + (rank,), dtype=torch.complex128)
+        out = torch.zeros(Yt.shape[:-2] + (rank,), dtype=torch.complex128)
         return _like_input(out, is_torch, device)
+    return _like_input(_sort_eigvals(_hankel_dmd_eigvals_unsorted(Yt, delay, rank)),
+                       is_torch, device)
 
+
+def _hankel_dmd_eigvals_unsorted(Yt, delay, rank):
+    """Core of :func:`hankel_dmd_eigvals` without checks and without sorting.
+
+    `Yt` is a finite, non-empty float64 CPU tensor ``(..., T, D)`` and `delay`,
+    `rank` are valid ints: the trainer calls this every epoch with inputs it
+    built itself, where re-validating costs as much as the decomposition.
+    The eigenvalues come in LAPACK's order, which is enough for
+    :func:`_eigenvalue_error_unchecked` (a minimum does not depend on order).
+    """
+    T, D = Yt.shape[-2:]
+    batch = Yt.shape[:-2]
+    n_cols = T - delay
     rows = D * delay
     # Row i of Ht is (y_i, ..., y_{i+tau}) flattened time-major: Ht = H^T. For a
-    # contiguous Y this is a view with overlapping strides, not a copy.
+    # contiguous Y this is a view with overlapping strides; materialising it
+    # costs less than the batched GEMM's slow path for such a view, with
+    # bit-identical products.
     # DMD eigenvalues are invariant to scaling a run; scaling each run to a
     # unit maximum keeps its Gram matrix clear of underflow and overflow.
     scale = Yt.abs().amax(dim=(-2, -1), keepdim=True)
     Yt = Yt / torch.where(scale > 0, scale, torch.ones((), dtype=torch.float64))
     Ht = Yt.unfold(-2, delay + 1, 1).transpose(-1, -2).reshape(
-        batch + (n_cols, D * (delay + 1)))
+        batch + (n_cols, D * (delay + 1))).contiguous()
     # One Gram matrix of the full Hankel matrix holds both H1 H1^T (top-left
     # block) and H2 H1^T (rows shifted by one sample, D rows).
     G = Ht.mT @ Ht
@@ -126,7 +142,7 @@ def hankel_dmd_eigvals(Y, delay=5, rank=2):
     s2_inv = s2.reciprocal().masked_fill_(s2 <= max(rows, n_cols) * _EPS * s2[..., :1], 0.0)
     # Ahat = U^T H2 V S^-1 with V = H1^T U S^-1, i.e. U^T (H2 H1^T) U S^-2.
     A_hat = (U.mT @ G[..., D:, :rows] @ U) * s2_inv[..., None, :]
-    return _like_input(_sort_eigvals(torch.linalg.eigvals(A_hat)), is_torch, device)
+    return torch.linalg.eigvals(A_hat)
 
 
 MATCHINGS = ("nearest", "one-to-one")
@@ -230,6 +246,15 @@ def _assignment_cost(dist):
     for s in range(0, N, step):
         out[s:s + step] = dist[s:s + step][:, rows, perms].sum(-1).min(-1).values
     return out
+
+
+def _eigenvalue_error_unchecked(target, estimated, matching="nearest"):
+    """:func:`eigenvalue_error` on complex128 tensors of matching batch shape, without checks."""
+    dist = torch.abs(target[..., :, None] - estimated[..., None, :])
+    if matching == "nearest":
+        return dist.min(dim=-1).values.mean(dim=-1)
+    K, Kp = dist.shape[-2:]
+    return _assignment_cost(dist.reshape(-1, K, Kp)).reshape(dist.shape[:-2]) / K
 
 
 def _as_real_float64(x, name):

@@ -88,8 +88,9 @@ class DesignOptions:
     data_integrator : {"fast", "cvodes"}
         Integrator of the SL / SN identification data: the compiled RK4 path
         (our choice, decision D11) or the CVODES reference.
-    progress : bool
-        Show progress bars.
+    progress : bool or None
+        Show a progress bar with an ETA during training; None (default):
+        only when standard error is a terminal.
     callback : callable or None
         Per-epoch hook of the policy-gradient engine (see
         :func:`koopman_place.engine.train_policy_gradient`).
@@ -125,7 +126,7 @@ class DesignOptions:
     pathwise_patience: int = 50
     operating_point: object = None
     data_integrator: str = "fast"
-    progress: bool = False
+    progress: object = None
     callback: object = None
 
     @classmethod
