@@ -1,9 +1,10 @@
 """Duffing oscillator: place the closed-loop eigenvalues from a settling time and an overshoot.
+============================================================================================
 
 A MATLAB-style session with koopman_place: plant, pole spec, design, check,
 simulate, pzmap / rlocus / response plots. The target is a 10 s settling
 time (2 % criterion) with 30 % overshoot: zeta = 0.36, wn = 1.09 rad/s,
-i.e. |z| = 0.962, arg z = 0.102 rad at dt = 0.1 s.
+i.e. ``|z|`` = 0.962, arg z = 0.102 rad at dt = 0.1 s.
 
 Run (with koopman_place installed, or ``PYTHONPATH=.`` from the repository root)::
 

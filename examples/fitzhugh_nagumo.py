@@ -1,8 +1,9 @@
 """FitzHugh-Nagumo neuron: place the closed-loop eigenvalues from a damping ratio and frequency.
+=============================================================================================
 
 A MATLAB-style session with koopman_place: plant, pole spec, design, check,
 simulate, pzmap / rlocus / response plots. The target is zeta = 0.2,
-wn = 1 rad/s, i.e. |z| = 0.980, arg z = 0.098 rad at dt = 0.1 s: close to
+wn = 1 rad/s, i.e. ``|z|`` = 0.980, arg z = 0.098 rad at dt = 0.1 s: close to
 the paper's e^{0.1i}, with a little damping.
 
 Run (with koopman_place installed, or ``PYTHONPATH=.`` from the repository root)::

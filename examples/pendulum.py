@@ -1,4 +1,5 @@
 """A user-defined plant: a damped pendulum written with CasADi, placed at zeta = 0.5, wn = 2 rad/s.
+================================================================================================
 
 Any nonlinear system goes through the same session as the paper's four:
 declare its states, input and right-hand side with CasADi symbols, give the

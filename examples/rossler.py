@@ -1,4 +1,5 @@
 """Rossler attractor: place the closed-loop eigenvalues given as continuous-time poles.
+====================================================================================
 
 A MATLAB-style session with koopman_place: plant, pole spec, design, check,
 simulate, pzmap / rlocus / response plots. The target is the s-plane pair

@@ -1,4 +1,5 @@
 """Van der Pol oscillator: place the closed-loop eigenvalues at 0.96 e^{+-0.2i}.
+=============================================================================
 
 A MATLAB-style session with koopman_place: plant, pole spec, design, check,
 simulate, pzmap / rlocus / response plots. The target is the paper's
