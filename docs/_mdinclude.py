@@ -94,12 +94,12 @@ def md_to_rst(markdown, heading_chars="-~^\""):
 def markdown_section(path, title):
     """The body of the ``## title...`` section of a Markdown file, up to the next heading of its level."""
     text = pathlib.Path(path).read_text(encoding="utf-8")
-    m = re.search(rf"^(#+) {re.escape(title)}.*$", text, flags=re.M)
+    m = re.search(rf"^(#+) {re.escape(title)}.*$", text, flags=re.MULTILINE)
     if m is None:
         raise ValueError(f"{path} has no section starting with {title!r}")
     level = len(m.group(1))
     rest = text[m.end():]
-    end = re.search(rf"^#{{1,{level}}} ", rest, flags=re.M)
+    end = re.search(rf"^#{{1,{level}}} ", rest, flags=re.MULTILINE)
     return rest[:end.start()] if end else rest
 
 

@@ -21,8 +21,9 @@ os.environ["SHOW"] = "0"
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-import koopman_place  # noqa: E402
-from _mdinclude import write_includes  # noqa: E402
+from _mdinclude import write_includes
+
+import koopman_place
 
 # The README and docs/deploy.md are the one source of these texts.
 write_includes(ROOT, DOCS / "_generated", {
