@@ -120,7 +120,8 @@ def test_koopman_is_initialised_from_the_sn_fit_of_its_seed():
     plant = systems.duffing()
     fits = {}
     (sn,) = design_many(plant, [(POLES, 3)], "sn", sn_fits=fits, **TINY)
-    (ours,) = design_many(plant, [(POLES, 3)], "koopman", sn_fits=fits, **dict(TINY, max_epochs=0))
+    (ours,) = design_many(plant, [(POLES, 3)], "koopman", sn_fits=fits,
+                          **dict(TINY, max_epochs=0, init="sn"))
     assert list(fits) == [3]
     np.testing.assert_array_equal(sn.A, ours.A)
     y = np.random.default_rng(0).standard_normal((5, 2))
@@ -259,3 +260,22 @@ def test_to_statespace_measurement_output_is_the_decoder_linearisation():
     np.testing.assert_allclose(ss.C, fd, atol=1e-6)
     with pytest.raises(ValueError, match="output must be"):
         ctrl.to_statespace(output="decoder")
+
+
+def test_initialisation_selection_keeps_the_best_candidate():
+    """The chosen start has the lowest validation error of all candidates, and training never loses it."""
+    import warnings
+    plant = systems.vanderpol()
+    lam = 0.96 * np.exp(0.2j)
+    jobs = [([lam, np.conj(lam)], 0), ([1.0, 1.0], 1)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        ctrls = design_many(plant, jobs, "koopman", **dict(TINY, max_epochs=0, n_sequences=20))
+        trained = design_many(plant, jobs, "koopman", **dict(TINY, n_sequences=20))
+    for c, t in zip(ctrls, trained):
+        v = c.info["init_validation"]
+        assert set(v) >= {"sn", "sl"} and any(k.startswith("local") for k in v)
+        assert c.info["init"] == min(v, key=v.get)
+        # Epoch 0 validates the chosen start on the same runs: same number.
+        assert c.info["best_validation_error"] == min(v.values())
+        assert t.info["best_validation_error"] <= min(t.info["init_validation"].values())
