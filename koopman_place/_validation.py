@@ -1,11 +1,15 @@
 """Argument checks shared by the whole package: pole sets, float arrays and integers."""
 
 import numbers
+import warnings
 
 import numpy as np
 
 __all__ = ["check_poles", "check_pole_batch", "poly_from_poles", "complete_pole_set",
-           "as_float_array", "as_positive_int", "POLE_RTOL"]
+           "as_float_array", "as_positive_int", "as_seed", "warn_unstable", "POLE_RTOL"]
+
+#: Largest seed numpy and torch both accept.
+MAX_SEED = 2**63 - 1
 
 #: Relative tolerance for deciding that a pole is real, or that two poles are a
 #: complex-conjugate pair: ``|Im p| <= POLE_RTOL |p|`` and
@@ -384,3 +388,35 @@ def _poly_from_canonical(p):
         c = coeffs[..., :deg + 1].copy()
         coeffs[..., 1:deg + 2] -= p[..., -1, None].real * c
     return coeffs
+
+
+def as_seed(seed, name="seed"):
+    """Check an integer seed in ``[0, 2**63 - 1]`` (what numpy and torch both accept).
+
+    Raises
+    ------
+    TypeError
+        If `seed` is not an int (``bool`` is refused).
+    ValueError
+        If `seed` is negative or above ``2**63 - 1``.
+
+    Examples
+    --------
+    >>> as_seed(3)
+    3
+    """
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, numbers.Integral):
+        raise TypeError(f"{name} must be an int, got {type(seed).__name__} {seed!r}")
+    if not 0 <= seed <= MAX_SEED:
+        raise ValueError(f"{name} must lie in [0, 2**63 - 1] (numpy and torch seeds), got {seed}")
+    return int(seed)
+
+
+def warn_unstable(poles, name="poles", stacklevel=3):
+    """Warn (``UserWarning``) when a discrete-time target lies outside the unit circle."""
+    p = np.asarray(poles, dtype=complex)
+    outside = np.abs(p) > 1.0 + 1e-12
+    if np.any(outside):
+        warnings.warn(f"unstable target: {name} has {int(outside.sum())} pole(s) outside the unit "
+                      f"circle (max |z| = {np.abs(p).max():.6g}); the closed loop is asked to "
+                      f"diverge", UserWarning, stacklevel=stacklevel)

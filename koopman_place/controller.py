@@ -6,6 +6,7 @@ import numpy as np
 import torch
 
 from . import export, persistence
+from ._validation import as_positive_int, as_seed
 from .acker import acker_np
 from .dmd import eigenvalue_error, hankel_dmd_eigvals
 from .engine import closed_loop_runs, evaluate_policies
@@ -113,13 +114,43 @@ class PolePlacementController:
         return self.plant.clip_input(u) if clip else u
 
     def _x0(self, x0, n_runs, rng):
+        if n_runs is not None:
+            n_runs = as_positive_int(n_runs, "n_runs")
         if x0 is None:
-            if n_runs is None:
-                n_runs = 1
-            return self.plant.sample_initial_states(n_runs, rng)
-        if isinstance(x0, numbers.Integral) and not isinstance(x0, bool):
-            return self.plant.sample_initial_states(int(x0), rng)
-        return self.plant._check_states(x0)
+            return self.plant.sample_initial_states(1 if n_runs is None else n_runs, rng)
+        if isinstance(x0, bool):
+            raise TypeError("x0 must be an array of initial states or a number of runs, got bool")
+        if isinstance(x0, numbers.Integral):
+            return self.plant.sample_initial_states(as_positive_int(x0, "x0 (a number of runs)"),
+                                                    rng)
+        x0 = self.plant._check_states(x0)
+        if n_runs is not None and n_runs != x0.shape[0]:
+            raise ValueError(f"n_runs = {n_runs} disagrees with the {x0.shape[0]} initial "
+                             f"states of x0; give one of them")
+        return x0
+
+    def _check_T(self, T, dmd=True):
+        if T is None:
+            return self.options.T
+        T = as_positive_int(T, "T")
+        if T < 2:
+            raise ValueError(f"T must be at least 2 samples, got {T}")
+        if dmd and T <= self.options.delay:
+            raise ValueError(f"T must exceed the design's delay ({self.options.delay}) for the "
+                             f"Hankel DMD estimate, got {T}")
+        return T
+
+    @staticmethod
+    def _check_integrator(integrator):
+        if not isinstance(integrator, str) or integrator not in ("fast", "cvodes"):
+            raise ValueError(f"integrator must be 'fast' or 'cvodes', got {integrator!r}")
+        return integrator
+
+    @staticmethod
+    def _rng(seed):
+        if isinstance(seed, np.random.Generator):
+            return seed
+        return np.random.default_rng(as_seed(seed))
 
     def simulate(self, x0=None, T=None, seed=0, n_runs=None, integrator="fast", noise=True):
         """Closed-loop runs with the deterministic policy.
@@ -145,13 +176,14 @@ class PolePlacementController:
             Applied (clipped) controls.
         X : numpy.ndarray, shape (N, T, n)
         """
-        T = self.options.T if T is None else T
-        rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        T = self._check_T(T, dmd=False)
+        integrator = self._check_integrator(integrator)
+        if not isinstance(noise, (bool, np.bool_)):
+            raise TypeError(f"noise must be a bool, got {type(noise).__name__}")
+        rng = self._rng(seed)
         x0 = self._x0(x0, n_runs, rng)
         if integrator == "cvodes":
             return self.plant.rollout(self, x0, T=T, seed=rng, noise=noise)
-        if integrator != "fast":
-            raise ValueError(f"integrator must be 'fast' or 'cvodes', got {integrator!r}")
         ey = self.plant.measurement_noise(rng, x0.shape[0], T) if noise else None
         Y, U, X = closed_loop_runs(self.plant, self.policy, x0, T, ey=ey)
         return Y, self.plant.clip_input(U), X
@@ -177,8 +209,19 @@ class PolePlacementController:
         Returns
         -------
         float or numpy.ndarray
+
+        Raises
+        ------
+        TypeError, ValueError
+            For ``n_runs < 1``, a `seed` that is not an int in
+            ``[0, 2**63 - 1]``, ``T <= delay`` or an unknown `integrator`.
+        systems.core.SimulationError
+            If a closed-loop run goes non-finite.
         """
-        T = self.options.T if T is None else T
+        T = self._check_T(T)
+        n_runs = as_positive_int(n_runs, "n_runs")
+        seed = as_seed(seed)
+        integrator = self._check_integrator(integrator)
         if integrator == "fast":
             err = evaluate_policies(self.plant, self.policy, self.poles, n_runs=n_runs, seed=seed,
                                     T=T, delay=self.options.delay)[0]
@@ -193,7 +236,7 @@ class PolePlacementController:
 
     def eigvals(self, n_runs=50, seed=123, T=None):
         """Hankel DMD eigenvalues of deterministic closed-loop runs, ``(n_runs, K)``."""
-        Y, _, _ = self.simulate(n_runs, T=T, seed=seed)
+        Y, _, _ = self.simulate(as_positive_int(n_runs, "n_runs"), T=self._check_T(T), seed=seed)
         return hankel_dmd_eigvals(Y, delay=self.options.delay, rank=self.K)
 
     # ------------------------------------------------------------ deploy

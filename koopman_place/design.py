@@ -14,9 +14,10 @@ the method registry (:mod:`koopman_place.registry`):
 - ``"rl"``: model-free REINFORCE with a plain MLP policy (:mod:`baselines.rl`).
 """
 
-import numbers
+import numpy as np
 
-from ._validation import check_poles
+from ._validation import as_seed, check_poles, warn_unstable
+from .acker import ControllabilityError
 from .options import DesignOptions
 from .registry import available_methods, get_method
 
@@ -27,6 +28,10 @@ def _check_plant(system):
     from systems import ControlSystem
     if not isinstance(system, ControlSystem):
         raise TypeError(f"system must be a systems.ControlSystem, got {type(system).__name__}")
+    if system.input_has_no_effect():
+        raise ControllabilityError(
+            f"system {system.name!r}: the input has no effect on the dynamics (df/du = 0 "
+            f"identically), so no controller can move its poles")
     return system
 
 
@@ -42,13 +47,17 @@ def _check_method(method, system):
         raise ValueError(f"system {system.name!r} has no finite input bounds; every method needs "
                          f"them (random-control identification data, exploration noise sigma^2 = "
                          f"half the bound width, clipping)")
+    lo, hi = system.input_bounds
+    if np.any(hi <= lo):
+        bad = np.flatnonzero(hi <= lo).tolist()
+        raise ValueError(f"system {system.name!r} has input_bounds of zero width at input(s) "
+                         f"{bad}: a design needs room to move the input (random-control data, "
+                         f"exploration noise sigma^2 = half the bound width)")
     return spec
 
 
 def _check_seed(seed):
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
-        raise TypeError(f"seed must be an int, got {type(seed).__name__}")
-    return int(seed)
+    return as_seed(seed)
 
 
 def design_many(system, jobs, method="koopman", *, sn_fits=None, **options):
@@ -77,7 +86,17 @@ def design_many(system, jobs, method="koopman", *, sn_fits=None, **options):
     system = _check_plant(system)
     spec = _check_method(method, system)
     opts = options if isinstance(options, DesignOptions) else DesignOptions.from_kwargs(**options)
-    jobs = [(check_poles(p, name="poles"), _check_seed(s)) for p, s in jobs]
+    opts.validate()
+    try:
+        jobs = list(jobs)
+        pairs = [tuple(job) for job in jobs]
+    except TypeError:
+        raise TypeError(f"jobs must be a sequence of (poles, seed) pairs, got {jobs!r}") from None
+    if any(len(job) != 2 for job in pairs):
+        raise ValueError("jobs must be a sequence of (poles, seed) pairs")
+    jobs = [(check_poles(p, name="poles"), _check_seed(s)) for p, s in pairs]
+    for p, _ in jobs:
+        warn_unstable(p, "poles", stacklevel=4)
     if not jobs:
         raise ValueError("jobs must not be empty")
     K = len(jobs[0][0])
@@ -128,12 +147,25 @@ def design_pole_placement(system, poles, method="koopman", seed=0, **options):
     Raises
     ------
     TypeError
-        For an unknown option, a non-integer seed, or a system that is not a
-        ``systems.ControlSystem``.
+        For an unknown option, an option of the wrong type, a non-integer
+        seed, or a system that is not a ``systems.ControlSystem``.
     ValueError
         For an unknown method, poles that are not conjugate-closed or of the
-        wrong count, a multi-input system with an Ackermann method, or a
-        system without input bounds.
+        wrong count, a multi-input system with an Ackermann method, a
+        system without input bounds or with bounds of zero width, a seed
+        outside ``[0, 2**63 - 1]``, or an option out of range.
+    ControllabilityError
+        (a ValueError) If the input has no effect on the dynamics.
+
+    Warns
+    -----
+    UserWarning
+        "unstable target" when a pole lies outside the unit circle.
+
+    Notes
+    -----
+    Targets are discrete-time poles: a target outside the unit circle asks
+    for an unstable closed loop; it is accepted, with a warning.
 
     Examples
     --------

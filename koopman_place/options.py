@@ -1,6 +1,7 @@
 """Options of :func:`koopman_place.design_pole_placement`; the defaults are the paper's protocol."""
 
 import dataclasses
+import numbers
 
 import numpy as np
 
@@ -55,7 +56,8 @@ class DesignOptions:
         SN prediction horizon L. Paper: 4.
     loss_weights : tuple of float
         SN weights of (reconstruction, latent prediction, measurement prediction)
-        errors (our choice: (1, 1, 1)).
+        errors (our choice: (1, 1, 1)). Three finite numbers >= 0, at least
+        one of them > 0 (a zero weight switches a term off).
     extra_poles : sequence of complex or None
         SL only: poles added to the target set when the measurement has more
         dimensions than there are targets. None: a real pole at 0.5 max|lambda|
@@ -71,6 +73,25 @@ class DesignOptions:
     callback : callable or None
         Per-epoch hook of the policy-gradient engine (see
         :func:`koopman_place.engine.train_policy_gradient`).
+
+    Raises
+    ------
+    TypeError
+        If a field has the wrong type: integer fields take an ``int`` (not a
+        ``bool`` or a ``float``), real fields a real number (not a string).
+    ValueError
+        If a field is out of range (e.g. ``horizon=0``, ``batch_size < 2``,
+        ``T <= delay``, ``gamma`` outside ``(0, 1]``). Every option is checked
+        when the options are built, before any data is generated or fitted.
+
+    Examples
+    --------
+    >>> DesignOptions(max_epochs=100).max_epochs
+    100
+    >>> DesignOptions(horizon=0)
+    Traceback (most recent call last):
+    ...
+    ValueError: horizon must be positive, got 0
     """
 
     max_epochs: int = 10_000
@@ -97,6 +118,88 @@ class DesignOptions:
     data_integrator: str = "fast"
     progress: bool = False
     callback: object = None
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self):
+        """Check every field; see the class docstring for the rules. Returns self."""
+        for name, minimum in (("max_epochs", 0), ("batch_size", 2), ("T", 2), ("delay", 1),
+                              ("n_validation", 1), ("eval_every", 1), ("patience", 0),
+                              ("n_sequences", 2), ("pretrain_epochs", 1),
+                              ("pretrain_patience", 1), ("sn_batch_size", 1), ("hidden", 1),
+                              ("horizon", 1)):
+            setattr(self, name, _check_int(getattr(self, name), name, minimum))
+        if self.T <= self.delay:
+            raise ValueError(f"T ({self.T}) must exceed delay ({self.delay})")
+        self.lr = _check_real(self.lr, "lr")
+        if self.lr <= 0:
+            raise ValueError(f"lr must be positive, got {self.lr}")
+        self.gamma = _check_real(self.gamma, "gamma")
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"gamma must lie in (0, 1], got {self.gamma}")
+        if self.sigma is not None:
+            if isinstance(self.sigma, (str, bytes)) or isinstance(self.sigma, bool):
+                raise TypeError(f"sigma must be a positive number, an array of them or None, "
+                                f"got {type(self.sigma).__name__}")
+            try:
+                sig = np.asarray(self.sigma, dtype=float)
+            except (TypeError, ValueError):
+                raise TypeError(f"sigma must be a positive number, an array of them or None, "
+                                f"got {self.sigma!r}") from None
+            if sig.size == 0 or not np.all(np.isfinite(sig)) or np.any(sig <= 0):
+                raise ValueError(f"sigma must be finite and > 0 (a zero exploration std gives "
+                                 f"no policy gradient), got {self.sigma!r}")
+        self.max_cond = _check_real(self.max_cond, "max_cond", allow_inf=True)
+        if self.max_cond < 1:
+            raise ValueError(f"max_cond must be >= 1 (a condition number), got {self.max_cond}")
+        if isinstance(self.rl_hidden, (str, bytes)) or not isinstance(self.rl_hidden, (tuple, list)):
+            raise TypeError(f"rl_hidden must be a tuple of positive ints, got {self.rl_hidden!r}")
+        self.rl_hidden = tuple(_check_int(h, f"rl_hidden[{i}]", 1)
+                               for i, h in enumerate(self.rl_hidden))
+        if isinstance(self.loss_weights, (str, bytes)) or not isinstance(self.loss_weights,
+                                                                         (tuple, list, np.ndarray)):
+            raise TypeError(f"loss_weights must be a tuple of three numbers, got "
+                            f"{self.loss_weights!r}")
+        if len(self.loss_weights) != 3:
+            raise ValueError(f"loss_weights must hold 3 weights (reconstruction, latent "
+                             f"prediction, measurement prediction), got {len(self.loss_weights)}")
+        w = tuple(_check_real(v, f"loss_weights[{i}]") for i, v in enumerate(self.loss_weights))
+        if any(v < 0 for v in w) or not any(v > 0 for v in w):
+            raise ValueError(f"loss_weights must be >= 0 with at least one > 0, got {w}")
+        self.loss_weights = w
+        if self.extra_poles is not None and np.size(self.extra_poles) > 0:
+            from ._validation import check_poles
+            check_poles(self.extra_poles, name="extra_poles")
+        op = self.operating_point
+        if op is not None:
+            if isinstance(op, str):
+                if op not in ("auto", "origin", "natural"):
+                    raise ValueError(f"operating_point must be 'auto', 'origin', 'natural', a "
+                                     f"pair (x_e, u_e) or None, got {op!r}")
+            else:
+                try:
+                    x_e, u_e = op
+                except (TypeError, ValueError):
+                    raise TypeError(f"operating_point must be None, a rule name or a pair "
+                                    f"(x_e, u_e), got {op!r}") from None
+                for part, v in (("x_e", x_e), ("u_e", u_e)):
+                    try:
+                        a = np.asarray(v, dtype=float)
+                    except (TypeError, ValueError):
+                        raise TypeError(f"operating_point {part} must be numeric, "
+                                        f"got {v!r}") from None
+                    if not np.all(np.isfinite(a)):
+                        raise ValueError(f"operating_point {part} must be finite, got {v!r}")
+        if self.data_integrator not in ("fast", "cvodes"):
+            raise ValueError(f"data_integrator must be 'fast' or 'cvodes', "
+                             f"got {self.data_integrator!r}")
+        if self.progress is not None and not isinstance(self.progress, (bool, np.bool_)):
+            raise TypeError(f"progress must be a bool or None, got {type(self.progress).__name__}")
+        if self.callback is not None and not callable(self.callback):
+            raise TypeError(f"callback must be callable or None, got "
+                            f"{type(self.callback).__name__}")
+        return self
 
     @classmethod
     def from_kwargs(cls, **kwargs):
@@ -128,3 +231,25 @@ class DesignOptions:
         if op is not None and not isinstance(op, str):
             d["operating_point"] = [np.asarray(v, dtype=float).ravel().tolist() for v in op]
         return d
+
+
+def _check_int(value, name, minimum):
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__} {value!r}")
+    value = int(value)
+    if value < minimum:
+        if minimum == 1:
+            raise ValueError(f"{name} must be positive, got {value}")
+        if minimum == 0:
+            raise ValueError(f"{name} must be >= 0, got {value}")
+        raise ValueError(f"{name} must be at least {minimum}, got {value}")
+    return value
+
+
+def _check_real(value, name, allow_inf=False):
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
+    value = float(value)
+    if np.isnan(value) or (np.isinf(value) and not allow_inf):
+        raise ValueError(f"{name} must be finite, got {value}")
+    return value

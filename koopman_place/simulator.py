@@ -13,14 +13,25 @@ import ctypes
 import casadi as ca
 import numpy as np
 
+from systems.core import SimulationError
+
 from . import _compiled
 from .nn import mlp_casadi, n_layer_params
 
 __all__ = ["FastSimulator", "fast_simulator"]
 
 _DRIVER = r"""
+#include <math.h>
 #include <stdlib.h>
 #include <string.h>
+
+/* Status of a driver whose state went non-finite; bad[0], bad[1] = run, step. */
+#define KP_NONFINITE 77
+
+static int kp_finite(const casadi_real* x) {
+  for (int i = 0; i < KP_NX; ++i) if (!isfinite(x[i])) return 0;
+  return 1;
+}
 
 typedef int (*kp_fun)(const casadi_real**, casadi_real**, casadi_int*, casadi_real*, int);
 typedef int (*kp_work_fun)(casadi_int*, casadi_int*, casadi_int*, casadi_int*);
@@ -46,13 +57,15 @@ static void kp_free(kp_mem* m) { free((void*) m->arg); free(m->res); free(m->iw)
 static const casadi_real kp_zeros[KP_MAXDIM] = {0};
 
 /* x (N, n), u (N, J) -> xn (N, n): one sample time of N runs. */
-int kp_step(casadi_int N, const casadi_real* x, const casadi_real* u, casadi_real* xn) {
+int kp_step(casadi_int N, const casadi_real* x, const casadi_real* u, casadi_real* xn,
+            casadi_int* bad) {
   kp_mem m; kp_work_fun works[1] = {ol_step_work};
   if (kp_alloc(&m, works, 1)) return -1;
   int flag = 0;
   for (casadi_int r = 0; r < N && !flag; ++r) {
     m.arg[0] = x + r * KP_NX; m.arg[1] = u + r * KP_NU; m.res[0] = xn + r * KP_NX;
     flag = ol_step(m.arg, m.res, m.iw, m.w, 0);
+    if (!flag && !kp_finite(xn + r * KP_NX)) { bad[0] = r; bad[1] = 0; flag = KP_NONFINITE; }
   }
   kp_free(&m);
   return flag;
@@ -60,7 +73,7 @@ int kp_step(casadi_int N, const casadi_real* x, const casadi_real* u, casadi_rea
 
 /* x0 (N, n), U (N, T-1, J) -> X (N, T, n) */
 int kp_open_loop(casadi_int N, casadi_int T, const casadi_real* x0, const casadi_real* U,
-                 casadi_real* X) {
+                 casadi_real* X, casadi_int* bad) {
   kp_mem m; kp_work_fun works[1] = {ol_step_work};
   if (kp_alloc(&m, works, 1)) return -1;
   int flag = 0;
@@ -71,6 +84,7 @@ int kp_open_loop(casadi_int N, casadi_int T, const casadi_real* x0, const casadi
       m.arg[0] = Xr + t * KP_NX; m.arg[1] = U + (r * (T - 1) + t) * KP_NU;
       m.res[0] = Xr + (t + 1) * KP_NX;
       flag = ol_step(m.arg, m.res, m.iw, m.w, 0);
+      if (!flag && !kp_finite(Xr + (t + 1) * KP_NX)) { bad[0] = r; bad[1] = t; flag = KP_NONFINITE; }
     }
   }
   kp_free(&m);
@@ -97,7 +111,7 @@ _DRIVER_CLOSED = r"""
    Outputs X (N, T, n), Y (N, T, D), U (N, T-1, J): U is u_t before clipping. */
 int kp_closed_loop(casadi_int N, casadi_int T, const casadi_real* x0, const casadi_real* ey,
                    const casadi_real* eu, const casadi_real* theta, const casadi_int* pidx,
-                   casadi_real* X, casadi_real* Y, casadi_real* U) {
+                   casadi_real* X, casadi_real* Y, casadi_real* U, casadi_int* bad) {
   kp_mem m; kp_work_fun works[2] = {cl_step_work, meas_work};
   if (kp_alloc(&m, works, 2)) return -1;
   int flag = 0;
@@ -114,6 +128,7 @@ int kp_closed_loop(casadi_int N, casadi_int T, const casadi_real* x0, const casa
       m.res[1] = Y + (r * T + t) * KP_NY;
       m.res[2] = U + (r * (T - 1) + t) * KP_NU;
       flag = cl_step(m.arg, m.res, m.iw, m.w, 0);
+      if (!flag && !kp_finite(Xr + (t + 1) * KP_NX)) { bad[0] = r; bad[1] = t; flag = KP_NONFINITE; }
     }
     m.arg[0] = Xr + (T - 1) * KP_NX;
     m.arg[1] = ey ? ey + (r * T + T - 1) * KP_NY : kp_zeros;
@@ -138,6 +153,12 @@ class FastSimulator:
         simulation is available.
     substeps : int, optional
         RK4 steps per sample time; ``plant.rk4_substeps`` by default.
+
+    Raises
+    ------
+    systems.core.SimulationError
+        From the simulation methods, when a state goes non-finite (diverging
+        or NaN dynamics); the message names the run and the step.
 
     Notes
     -----
@@ -198,9 +219,23 @@ class FastSimulator:
             self._maps[key] = self._functions[name].map(n)
         return self._maps[key]
 
-    def _check(self, flag, what):
+    def _check(self, flag, what, bad=None):
+        if flag == 77 and bad is not None:
+            self._nonfinite(int(bad[0]), int(bad[1]), what)
         if flag != 0:
             raise RuntimeError(f"compiled {what} failed with status {flag}")
+
+    def _nonfinite(self, run, step, what):
+        raise SimulationError(
+            f"{what} of {self.plant.name!r}: the state of run {run} went non-finite at step "
+            f"{step} (t = {step} -> {step + 1}; diverging or NaN dynamics)", run=run, step=step)
+
+    def _check_finite(self, X, what):
+        """The VM path's counterpart of the driver's check: X is (N, T, n)."""
+        bad = ~np.isfinite(X).all(axis=2)
+        if bad.any():
+            run, t1 = (int(v) for v in np.argwhere(bad)[0])
+            self._nonfinite(run, t1 - 1, what)
 
     # ------------------------------------------------------------ open loop
     def step(self, x, u):
@@ -209,12 +244,16 @@ class FastSimulator:
         u = np.ascontiguousarray(u, dtype=np.float64)
         N = x.shape[0]
         if self._lib is None:
-            return np.asarray(self._mapped("ol_step", N)(x.T, u.T)).T.reshape(N, -1).copy()
+            xn = np.asarray(self._mapped("ol_step", N)(x.T, u.T)).T.reshape(N, -1).copy()
+            self._check_finite(np.stack([x, xn], axis=1), "step")
+            return xn
         xn = np.empty_like(x)
         p = self.plant
+        bad = np.zeros(2, dtype=np.int64)
         self._check(self._lib.kp_step(
             _ll(N), _compiled.as_c(x, (N, p.n_states), "x"),
-            _compiled.as_c(u, (N, p.n_inputs), "u"), _compiled.as_c(xn, x.shape, "xn")), "step")
+            _compiled.as_c(u, (N, p.n_inputs), "u"), _compiled.as_c(xn, x.shape, "xn"),
+            _compiled.as_c(bad, (2,), "bad", np.int64)), "step", bad)
         return xn
 
     def open_loop(self, x0, U):
@@ -227,12 +266,15 @@ class FastSimulator:
         if self._lib is None:
             X[:, 0] = x0
             for t in range(T - 1):
-                X[:, t + 1] = self.step(X[:, t], U[:, t])
+                X[:, t + 1] = np.asarray(self._mapped("ol_step", N)(X[:, t].T, U[:, t].T)).T
+            self._check_finite(X, "open loop")
             return X
+        bad = np.zeros(2, dtype=np.int64)
         self._check(self._lib.kp_open_loop(
             _ll(N), _ll(T), _compiled.as_c(x0, (N, p.n_states), "x0"),
-            _compiled.as_c(U, (N, T - 1, p.n_inputs), "U"), _compiled.as_c(X, X.shape, "X")),
-            "open loop")
+            _compiled.as_c(U, (N, T - 1, p.n_inputs), "U"), _compiled.as_c(X, X.shape, "X"),
+            _compiled.as_c(bad, (2,), "bad", np.int64)),
+            "open loop", bad)
         return X
 
     def measure(self, X, E=None):
@@ -302,12 +344,14 @@ class FastSimulator:
         if self._lib is None:
             return self._closed_loop_vm(x0, theta, T, policy_index, ey, eu, X, Y, U)
         c = _compiled.as_c
+        bad = np.zeros(2, dtype=np.int64)
         self._check(self._lib.kp_closed_loop(
             _ll(N), _ll(T), c(x0, (N, n), "x0"),
             None if ey is None else c(ey, (N, T, D), "ey"),
             None if eu is None else c(eu, (N, T - 1, J), "eu"),
             c(theta, theta.shape, "theta"), c(policy_index, (N,), "policy_index", np.int64),
-            c(X, X.shape, "X"), c(Y, Y.shape, "Y"), c(U, U.shape, "U")), "closed loop")
+            c(X, X.shape, "X"), c(Y, Y.shape, "Y"), c(U, U.shape, "U"),
+            c(bad, (2,), "bad", np.int64)), "closed loop", bad)
         return Y, U, X
 
     def _closed_loop_vm(self, x0, theta, T, pidx, ey, eu, X, Y, U):
@@ -323,6 +367,7 @@ class FastSimulator:
             X[:, t + 1] = np.asarray(xn).T
             Y[:, t] = np.asarray(y).T
             U[:, t] = np.asarray(u).T
+        self._check_finite(X, "closed loop")
         Y[:, T - 1] = self.measure(X[:, T - 1], None if ey is None else ey[:, T - 1])
         return Y, U, X
 

@@ -6,7 +6,23 @@ import typing
 import casadi as ca
 import numpy as np
 
-__all__ = ["ControlSystem", "OperatingPoint"]
+__all__ = ["ControlSystem", "OperatingPoint", "SimulationError"]
+
+
+class SimulationError(RuntimeError):
+    """A simulation went non-finite (diverging or NaN dynamics) or its integrator failed.
+
+    Attributes
+    ----------
+    run : int or None
+        Index of the first offending run (None when the integrator does not say).
+    step : int or None
+        Sample step ``t`` whose advance to ``t + 1`` failed.
+    """
+
+    def __init__(self, message, run=None, step=None):
+        super().__init__(message)
+        self.run, self.step = run, step
 
 
 def _as_bounds(bounds, size, name, allow_none=True):
@@ -42,7 +58,26 @@ def _as_symbol_vector(sym, name):
         raise TypeError(f"{name} must be purely symbolic (ca.SX.sym), not an expression")
     if sym.size2() != 1:
         raise ValueError(f"{name} must be a column vector, got shape {sym.shape}")
+    if sym.size1() == 0:
+        raise ValueError(f"{name} must hold at least one symbol, got shape {sym.shape}")
     return sym
+
+
+def _as_output(output):
+    if isinstance(output, (list, tuple)):
+        if not output:
+            raise ValueError("output must hold at least one expression, got an empty sequence")
+        try:
+            output = ca.vertcat(*output)
+        except Exception:
+            raise TypeError(f"output must be a CasADi expression or a list of them, got "
+                            f"{[type(o).__name__ for o in output]}") from None
+    if not isinstance(output, (ca.SX, ca.MX)):
+        raise TypeError(f"output must be a CasADi expression of the states (or a list of them), "
+                        f"got {type(output).__name__}")
+    if output.size2() != 1 or output.size1() == 0:
+        raise ValueError(f"output must be a column vector, got shape {output.shape}")
+    return output
 
 
 class ControlSystem:
@@ -63,13 +98,14 @@ class ControlSystem:
     rhs : casadi.SX
         Right-hand side ``f(x, u)``, an expression of `states` and `inputs`
         with shape ``(n, 1)``.
-    output : casadi.SX, optional
-        Measurement function ``h(x)`` of shape ``(D, 1)``. Identity by default.
+    output : casadi.SX or list of casadi.SX, optional
+        Measurement function ``h(x)`` of shape ``(D, 1)`` (a list of scalar
+        expressions is stacked). Identity by default.
     state_bounds, input_bounds : pair of float or array_like, optional
         ``(lo, hi)``; scalars apply to every element. ``None`` means unbounded.
     initial_state : pair of float or array_like, optional
-        Box ``(lo, hi)`` from which initial states are drawn uniformly. By
-        default the state bounds.
+        Box ``(lo, hi)`` from which initial states are drawn uniformly; it
+        must lie inside the state bounds. By default the state bounds.
     dt : float, default 0.1
         Sample time of the zero-order hold [s].
     noise_std : float, default 1e-2
@@ -114,10 +150,7 @@ class ControlSystem:
             raise ValueError(f"rhs has shape {rhs.shape} but states has shape {self.states.shape}: "
                              f"the right-hand side must have one entry per state")
         self.rhs = rhs
-        if output is None:
-            output = self.states
-        elif output.size2() != 1:
-            raise ValueError(f"output must be a column vector, got shape {output.shape}")
+        output = self.states if output is None else _as_output(output)
         self.output = output
         bad = set(ca.symvar(ca.vertcat(rhs))) - set(ca.symvar(ca.vertcat(self.states, self.inputs)))
         if bad:
@@ -136,7 +169,8 @@ class ControlSystem:
             raise ValueError(f"noise_std must be a finite number >= 0, got {noise_std!r}")
         self.noise_std = float(noise_std)
         self.name = str(name)
-        if not isinstance(rk4_substeps, numbers.Integral) or rk4_substeps < 1:
+        if (isinstance(rk4_substeps, bool) or not isinstance(rk4_substeps, numbers.Integral)
+                or rk4_substeps < 1):
             raise ValueError(f"rk4_substeps must be a positive integer, got {rk4_substeps!r}")
         self.rk4_substeps = int(rk4_substeps)
 
@@ -145,6 +179,17 @@ class ControlSystem:
         if initial_state is None:
             initial_state = self.state_bounds
         self.initial_state = _as_bounds(initial_state, self.n_states, "initial_state")
+        slo, shi = self.state_bounds
+        ilo, ihi = self.initial_state
+        outside = (ilo < slo) | (ihi > shi)
+        if outside.any():
+            bad = np.flatnonzero(outside).tolist()
+            raise ValueError(f"initial_state must lie inside state_bounds: at state(s) {bad} the "
+                             f"box [{ilo[bad].tolist()}, {ihi[bad].tolist()}] leaves "
+                             f"[{slo[bad].tolist()}, {shi[bad].tolist()}]")
+        if integrator_options is not None and not isinstance(integrator_options, dict):
+            raise TypeError(f"integrator_options must be a dict, got "
+                            f"{type(integrator_options).__name__}")
 
         self.integrator_options = {"abstol": 1e-12, "reltol": 1e-12}
         if integrator_options:
@@ -184,6 +229,16 @@ class ControlSystem:
         """True when every state has a finite bound on both sides."""
         return bool(np.isfinite(self.state_bounds[0]).all() and np.isfinite(self.state_bounds[1]).all())
 
+    def input_has_no_effect(self):
+        """True when ``df/du`` is identically zero (symbolically): the input cannot act.
+
+        Such a plant can be simulated, but no controller can move its poles.
+        """
+        if not ca.depends_on(self.rhs, self.inputs):
+            return True
+        jac = ca.jacobian(self.rhs, self.inputs)
+        return all(ca.simplify(jac[i]).is_zero() for i in range(jac.numel()))
+
     def __repr__(self):
         return (f"ControlSystem(name={self.name!r}, n_states={self.n_states}, "
                 f"n_inputs={self.n_inputs}, n_outputs={self.n_outputs}, dt={self.dt}, "
@@ -203,7 +258,9 @@ class ControlSystem:
 
         The control is clipped to its bound, held over `dt` and integrated
         with `substeps` classical Runge-Kutta steps; the result is clipped to
-        the state bound, exactly as in :meth:`step`. CVODES (:meth:`step`)
+        the state bound, exactly as in :meth:`step`, except that a non-finite
+        result (diverging or NaN dynamics) comes out as NaN rather than as the
+        bound, so that callers can detect it. CVODES (:meth:`step`)
         stays the reference; this function is the fast path.
 
         Parameters
@@ -236,30 +293,45 @@ class ControlSystem:
             k3 = f(x + h / 2 * k2, u)
             k4 = f(x + h * k3, u)
             x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return self._clip_symbolic(x, *self.state_bounds)
+        return self._clip_symbolic(x, *self.state_bounds, keep_nonfinite=True)
 
     @staticmethod
-    def _clip_symbolic(v, lo, hi):
+    def _clip_symbolic(v, lo, hi, keep_nonfinite=False):
         out = []
         for i in range(v.size1()):
-            e = v[i]
+            raw = e = v[i]
             if np.isfinite(lo[i]):
                 e = ca.fmax(e, lo[i])
             if np.isfinite(hi[i]):
                 e = ca.fmin(e, hi[i])
+            if keep_nonfinite and e is not raw:
+                # fmin/fmax turn NaN and inf into the bound and would hide a
+                # diverging step; NaN is what the simulators look for.
+                e = ca.if_else(ca.fabs(raw) < np.inf, e, np.nan)
             out.append(e)
         return ca.vertcat(*out)
 
     # ------------------------------------------------------------ validation
     def _check_states(self, x, name="x0"):
-        x = np.asarray(x, dtype=float)
+        if isinstance(x, (str, bytes)):
+            raise TypeError(f"{name} must be numeric, got {type(x).__name__}")
+        try:
+            x = np.asarray(x, dtype=float)
+        except (TypeError, ValueError):
+            raise TypeError(f"{name} must be an array of numbers, got {type(x).__name__}") from None
         if x.ndim == 1:
             x = x[None, :]
-        if x.ndim != 2 or x.shape[1] != self.n_states:
+        if x.ndim != 2 or x.shape[1] != self.n_states or x.shape[0] == 0:
             raise ValueError(f"{name} must have shape (N, {self.n_states}) or ({self.n_states},), "
                              f"got {x.shape}")
         if not np.isfinite(x).all():
             raise ValueError(f"{name} contains non-finite values")
+        lo, hi = self.state_bounds
+        outside = (x < lo) | (x > hi)
+        if outside.any():
+            r, i = (int(v) for v in np.argwhere(outside)[0])
+            raise ValueError(f"{name} lies outside the state bounds: {name}[{r}, {i}] = "
+                             f"{x[r, i]} is not in [{lo[i]}, {hi[i]}]")
         return x
 
     def _check_controls(self, u, n_runs, name="U"):
@@ -338,12 +410,24 @@ class ControlSystem:
             raise ValueError("u contains non-finite values")
         return self._step(x, self.clip_input(u))
 
-    def _step(self, x, u):
+    def _step(self, x, u, t=None):
         n = x.shape[0]
+        at = "" if t is None else f" at step {t} (t = {t} -> {t + 1})"
         F = self._cvodes_maps.get(n)
         if F is None:
             F = self._cvodes_maps[n] = self._cvodes.map(n)
-        xf = np.asarray(F(x0=x.T, p=u.T)["xf"]).reshape(self.n_states, n).T
+        try:
+            xf = np.asarray(F(x0=x.T, p=u.T)["xf"]).reshape(self.n_states, n).T
+        except RuntimeError as exc:
+            raise SimulationError(
+                f"CVODES failed to integrate {self.name!r}{at} in one of {n} run(s) "
+                f"(diverging or non-finite dynamics?): {str(exc).splitlines()[-1][:300]}",
+                step=t) from None
+        bad = ~np.isfinite(xf).all(axis=1)
+        if bad.any():
+            r = int(np.argmax(bad))
+            raise SimulationError(f"the state of {self.name!r} went non-finite in run {r}{at} "
+                                  f"(diverging or NaN dynamics)", run=r, step=t)
         return self.clip_state(xf)
 
     def sample_initial_states(self, n_runs, seed=None):
@@ -387,7 +471,7 @@ class ControlSystem:
         X[:, 0] = x0
         Uc = self.clip_input(U)
         for t in range(T - 1):
-            X[:, t + 1] = self._step(X[:, t], Uc[:, t])
+            X[:, t + 1] = self._step(X[:, t], Uc[:, t], t)
         Y = self._output_batch(X.reshape(-1, self.n_states)).reshape(N, T, self.n_outputs)
         if noise:
             Y = Y + self.measurement_noise(self._rng(seed), N, T)
@@ -435,7 +519,7 @@ class ControlSystem:
             if not np.isfinite(u).all():
                 raise ValueError(f"policy returned non-finite controls at step {t}")
             U[:, t] = self.clip_input(u)
-            X[:, t + 1] = self._step(X[:, t], U[:, t])
+            X[:, t + 1] = self._step(X[:, t], U[:, t], t)
         return Y, U, X
 
     @staticmethod
