@@ -22,6 +22,7 @@ At its end it writes ``DIR/table.md``, ``DIR/RESULTS.md`` and
 
 import argparse
 import json
+import math
 import os
 import shlex
 import signal
@@ -35,9 +36,23 @@ _METHOD_ALIASES = {"ours": "koopman", "koopman": "koopman", "sl": "sl", "sn": "s
 def _target(text):
     try:
         a, g = text.split(":")
-        return float(a), float(g)
+        a, g = float(a), float(g)
     except ValueError:
         raise argparse.ArgumentTypeError(f"a target is ABS:ARG, e.g. 0.96:0.2; got {text!r}")
+    if not (math.isfinite(a) and math.isfinite(g)) or a <= 0:
+        raise argparse.ArgumentTypeError(f"a target ABS:ARG needs a finite ABS > 0 and a finite "
+                                         f"ARG, got {text!r}")
+    return a, g
+
+
+def _positive_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
 
 
 def _method(text):
@@ -82,9 +97,9 @@ def build_parser():
                    help="subset of methods: ours (= koopman), sl, sn, rl (default: all)")
     r.add_argument("--targets", nargs="+", type=_target, metavar="ABS:ARG",
                    help="targets as |lambda|:arg lambda (default: the paper's six)")
-    r.add_argument("--seeds", type=int, metavar="N", help="experiments per cell (seeds 0..N-1; "
+    r.add_argument("--seeds", type=_positive_int, metavar="N", help="experiments per cell (seeds 0..N-1; "
                                                           "default: the profile's)")
-    r.add_argument("--eval-runs", type=int, metavar="N",
+    r.add_argument("--eval-runs", type=_positive_int, metavar="N",
                    help="evaluation runs per experiment (default: the profile's, 50)")
     r.add_argument("--set", dest="settings", action="append", type=_setting, default=[],
                    metavar="KEY=VALUE", help="override a DesignOptions field, e.g. "
@@ -95,10 +110,10 @@ def build_parser():
     r.add_argument("--address", metavar="ADDR",
                    help="Dask scheduler address, e.g. tcp://10.0.0.1:8786 (engine dask; without "
                         "it a local Dask cluster is started)")
-    r.add_argument("--workers", type=int, metavar="N",
+    r.add_argument("--workers", type=_positive_int, metavar="N",
                    help="local worker processes (default: the number of cores); 1 runs in this "
                         "process")
-    r.add_argument("--seeds-per-unit", type=int, metavar="N",
+    r.add_argument("--seeds-per-unit", type=_positive_int, metavar="N",
                    help="seeds trained together in one task unit (default: the profile's)")
     r.add_argument("--retry-failed", action="store_true", help="run failed runs again")
     r.add_argument("--no-shared-dir", action="store_true",
@@ -177,7 +192,7 @@ def _reproduce(args, argv):
     if options:
         try:
             DesignOptions.from_kwargs(**{**profile.options, **options})
-        except TypeError as exc:
+        except (TypeError, ValueError) as exc:
             print(f"koopman-place: error: --set: {exc}", file=sys.stderr)
             return 2
     out = args.out or os.path.join("results", profile.name)

@@ -1,6 +1,7 @@
 """The controller every design method returns: control law, closed-loop checks, linear views, persistence."""
 
 import numbers
+import os
 
 import numpy as np
 import torch
@@ -361,18 +362,32 @@ def load_controller(path, plant=None):
     ----------
     path : str or path-like
     plant : systems.ControlSystem, optional
-        Needed for user-defined systems; the paper's systems are rebuilt from
-        their saved name, variant and parameters.
+        The plant to attach; by default the one stored in the file is
+        rebuilt (paper plants from their name, variant and parameters,
+        user-defined plants from their serialised equations).
+
+    Raises
+    ------
+    TypeError
+        If `path` is not a path or `plant` is not a ``systems.ControlSystem``.
+    ValueError
+        If the file is missing, empty, truncated, damaged or not a
+        controller file (the message names the file), if its format version
+        is unknown, or if `plant` has other dimensions than the stored one.
     """
     state = persistence.load_controller_state(path, plant=plant)
-    opts = dict(state["options"])
-    if opts.get("extra_poles") is not None:
-        opts["extra_poles"] = [complex(a, b) for a, b in opts["extra_poles"]]
-    for key in ("rl_hidden", "loss_weights"):
-        opts[key] = tuple(opts[key])
-    if isinstance(opts.get("operating_point"), list):
-        opts["operating_point"] = tuple(np.asarray(v) for v in opts["operating_point"])
-    return PolePlacementController(state["plant"], state["method"], state["poles"],
-                                   policy_from_state(state["policy"]), model=state["model"],
-                                   decoder=state["decoder"], history=state["history"],
-                                   info=state["info"], options=DesignOptions(**opts))
+    try:
+        opts = dict(state["options"])
+        if opts.get("extra_poles") is not None:
+            opts["extra_poles"] = [complex(a, b) for a, b in opts["extra_poles"]]
+        for key in ("rl_hidden", "loss_weights"):
+            opts[key] = tuple(opts[key])
+        if isinstance(opts.get("operating_point"), list):
+            opts["operating_point"] = tuple(np.asarray(v) for v in opts["operating_point"])
+        return PolePlacementController(state["plant"], state["method"], state["poles"],
+                                       policy_from_state(state["policy"]), model=state["model"],
+                                       decoder=state["decoder"], history=state["history"],
+                                       info=state["info"], options=DesignOptions(**opts))
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError, RuntimeError) as exc:
+        raise ValueError(f"{os.fspath(path)!r} is a damaged controller file: cannot rebuild the "
+                         f"controller from it ({type(exc).__name__}: {exc})") from None

@@ -168,9 +168,22 @@ def load_controller_state(path, plant=None):
     if not isinstance(path, (str, bytes, os.PathLike)):
         raise TypeError(f"path must be a file path, got {type(path).__name__}")
     name = os.fspath(path)
-    if not os.path.isfile(name):
+    if isinstance(name, bytes):
+        name = os.fsdecode(name)
+    if plant is not None:
+        from systems import ControlSystem
+        if not isinstance(plant, ControlSystem):
+            raise TypeError(f"plant must be a systems.ControlSystem or None, got "
+                            f"{type(plant).__name__}")
+    if not os.path.exists(name):
         raise ValueError(f"controller file {name!r} does not exist")
+    if not os.path.isfile(name):
+        raise ValueError(f"controller file {name!r} is not a file")
     try:
+        with open(name, "rb") as fh:
+            is_zip = fh.read(4) == b"PK\x03\x04"
+        if not is_zip:
+            raise ValueError("not an .npz (zip) archive")
         with np.load(name, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
         meta = json.loads(arrays.pop("meta").tobytes().decode())
@@ -179,7 +192,8 @@ def load_controller_state(path, plant=None):
                          f"another kind): {type(exc).__name__}: {exc}") from None
     if not isinstance(meta, dict) or "format" not in meta:
         raise ValueError(f"{name!r} is not a controller file: it has no format version")
-    if meta["format"] not in READABLE_FORMATS:
+    fmt = meta["format"]
+    if isinstance(fmt, bool) or not isinstance(fmt, int) or fmt not in READABLE_FORMATS:
         raise ValueError(f"{name!r} has controller format {meta['format']!r}, but this version of "
                          f"koopman_place reads formats {READABLE_FORMATS}; load it with the "
                          f"version that wrote it")
@@ -205,6 +219,10 @@ def load_controller_state(path, plant=None):
         return {"method": meta["method"], "poles": poles, "policy": policy, "model": model,
                 "decoder": decoder, "history": history, "info": meta["info"],
                 "options": meta["options"], "plant": plant}
-    except (KeyError, TypeError, IndexError) as exc:
+    except (KeyError, TypeError, IndexError, AttributeError, RuntimeError) as exc:
         raise ValueError(f"{name!r} is a damaged controller file: missing or malformed "
-                         f"{exc}") from None
+                         f"{type(exc).__name__}: {str(exc).strip().splitlines()[0][:200]}") from None
+    except ValueError as exc:
+        if name in str(exc):
+            raise
+        raise ValueError(f"{name!r} is a damaged controller file: {exc}") from None

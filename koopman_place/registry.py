@@ -10,6 +10,7 @@ imports the baselines, and a user can add a method of their own with
 """
 
 import dataclasses
+import warnings
 from importlib import metadata
 
 __all__ = ["MethodSpec", "register_method", "get_method", "available_methods"]
@@ -70,7 +71,14 @@ def _load_entry_points():
     _loaded_entry_points = True
     for ep in metadata.entry_points(group=_ENTRY_POINT_GROUP):
         if ep.name not in _REGISTRY:
-            register_method(ep.load())
+            # A broken plug-in (stale package metadata, a failing import) must
+            # not take the registered methods down with it.
+            try:
+                register_method(ep.load())
+            except Exception as exc:
+                warnings.warn(f"skipping design method {ep.name!r} of the "
+                              f"{_ENTRY_POINT_GROUP!r} entry points ({ep.value}): "
+                              f"{type(exc).__name__}: {exc}", RuntimeWarning, stacklevel=3)
 
 
 def available_methods():

@@ -22,7 +22,7 @@ import numbers
 
 import numpy as np
 
-from ._validation import check_poles
+from ._validation import check_poles, warn_unstable
 
 __all__ = ["poles_from_spec", "spec_from_poles", "PoleSpec"]
 
@@ -165,6 +165,12 @@ def poles_from_spec(*, zeta=None, wn=None, settling_time=None, overshoot=None, d
     spec_from_poles : the inverse.
     koopman_place.design_pole_placement : takes the returned set.
 
+    Warns
+    -----
+    UserWarning
+        "unstable target" when a pole lies outside the unit circle
+        (``magnitude > 1``, or continuous poles with a positive real part).
+
     Notes
     -----
     Overshoot fixes the damping ratio,
@@ -209,7 +215,9 @@ def poles_from_spec(*, zeta=None, wn=None, settling_time=None, overshoot=None, d
         # Angles 0 and pi are real double poles; exp(1j pi) leaves an Im of 1e-16.
         if a == 0.0 or abs(a) == math.pi:
             lam = complex(m * math.cos(a), 0.0)
-        return check_poles([lam, np.conj(lam)], name="poles")
+        out = check_poles([lam, np.conj(lam)], name="poles")
+        warn_unstable(out, "poles_from_spec(magnitude=...)")
+        return out
 
     if dt is None:
         raise TypeError("dt (the sample time, e.g. plant.dt) is required to map continuous-time "
@@ -221,7 +229,9 @@ def poles_from_spec(*, zeta=None, wn=None, settling_time=None, overshoot=None, d
             raise TypeError(_form_message(given, "s_poles goes alone (with dt)"))
         s = check_poles(s_poles, name="s_poles")
         _check_nyquist(np.abs(s.imag), dt, "s_poles")
-        return _discretise(s, dt)
+        out = _discretise(s, dt)
+        warn_unstable(out, "poles_from_spec(s_poles=...)")
+        return out
 
     spec = set(given) & second_order
     if len(spec) != 2 or {"zeta", "overshoot"} <= spec:

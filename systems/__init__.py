@@ -4,10 +4,10 @@ This package knows nothing of learning: it defines plants, their bounds and
 their measurement noise, and simulates them open and closed loop.
 """
 
-from .core import ControlSystem
+from .core import ControlSystem, SimulationError
 from .library import SYSTEMS, duffing, fitzhugh_nagumo, paper_systems, rossler, vanderpol
 
-__all__ = ["ControlSystem", "vanderpol", "fitzhugh_nagumo", "duffing", "rossler",
+__all__ = ["ControlSystem", "SimulationError", "vanderpol", "fitzhugh_nagumo", "duffing", "rossler",
            "paper_systems", "SYSTEMS", "get_system"]
 
 

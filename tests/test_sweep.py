@@ -100,7 +100,9 @@ def test_stale_temp_files_are_ignored_and_cleaned(tmp_path):
     live = runs / f".tmp.{os.getpid()}.{host}.def.part"
     stale.write_text('{"id": "half-writ')
     live.write_text('{"id": "being written')
-    (runs / "x.json").write_text(json.dumps({"id": "x", "status": "ok"}))
+    (runs / "x.json").write_text(json.dumps({"id": "x", "status": "ok", "system": "vanderpol",
+                                             "method": "sl", "seed": 0, "mae": 0.1,
+                                             "target": {"abs": 1.0, "arg": 0.1}}))
     assert [r["id"] for r in read_records(str(tmp_path))] == ["x"]
     assert clean_stale_temp_files(str(tmp_path)) == 1
     assert not stale.exists() and live.exists()

@@ -24,6 +24,7 @@ _SCHEMA = 1
 _RUNS = "runs"
 _CONTROLLERS = "controllers"
 _MANIFEST = "sweep.json"
+_CLAIMS = "claims"
 _LOG = "sweep.log"
 _TMP_PREFIX = ".tmp."
 _TMP_SUFFIX = ".part"
@@ -55,6 +56,14 @@ class Profile:
     options: dict = dataclasses.field(default_factory=dict)
     seeds_per_unit: int = 5
     description: str = ""
+
+    def __post_init__(self):
+        from .._validation import as_positive_int
+        as_positive_int(self.n_seeds, "n_seeds")
+        as_positive_int(self.n_eval_runs, "n_eval_runs")
+        as_positive_int(self.seeds_per_unit, "seeds_per_unit")
+        if not isinstance(self.options, dict):
+            raise TypeError(f"options must be a dict, got {type(self.options).__name__}")
 
     def design_options(self):
         """The resolved :class:`DesignOptions` (defaults filled in)."""

@@ -10,7 +10,7 @@ import time
 
 from .profiles import EVAL_SEED_OFFSET, _LOG, _MANIFEST, _RUNS, _SCHEMA
 from .planning import _run_costs
-from .store import _json_safe, read_manifest, read_records, write_atomic
+from .store import _json_safe, read_manifest, read_records, record_problem, write_atomic
 from .provenance import _hms, _now
 
 __all__ = ['SweepReport', 'format_run_line']
@@ -47,6 +47,9 @@ class SweepReport:
         Runs finished and failed in this call.
     n_lost : int
         Runs of units that did not return (a worker died); rerun to resume.
+    n_elsewhere : int
+        Runs left to another sweep running into the same folder (claimed by
+        it), or finished by it in the meantime.
     wall_time : float
         Seconds of this call.
     """
@@ -57,6 +60,7 @@ class SweepReport:
     n_ok: int = 0
     n_failed: int = 0
     n_lost: int = 0
+    n_elsewhere: int = 0
     wall_time: float = 0.0
     errors: list = dataclasses.field(default_factory=list)
 
@@ -68,8 +72,9 @@ class SweepReport:
 class _Progress:
     """Progress bar over runs, plus a log line per run (stderr and ``OUT/sweep.log``)."""
 
-    def __init__(self, out, units, show, log):
+    def __init__(self, out, units, show, log, session=None):
         self.out = out
+        self.session = session
         # Estimated cost of each run: the ETA weighs runs by it, since the
         # costly units are scheduled first and runs arrive in bursts.
         self.cost = {}
@@ -131,9 +136,13 @@ class _Progress:
                 continue
             try:
                 with open(os.path.join(folder, name)) as fh:
-                    self.record(json.load(fh))
+                    rec = json.load(fh)
             except (OSError, ValueError):
-                pass
+                continue
+            # Another sweep into the same folder writes records too: count ours only.
+            if record_problem(rec, rid) is None and (self.session is None
+                                                      or rec.get("session") == self.session):
+                self.record(rec)
 
     def close(self):
         if self.bar is not None:

@@ -7,9 +7,10 @@ import warnings
 
 
 
+from .._validation import as_positive_int, as_seed
 from .profiles import _CONTROLLERS, _RUNS, get_profile
 from .planning import plan_runs, plan_units
-from .store import clean_stale_temp_files
+from .store import _host_tag, claim_run, clean_stale_temp_files, release_claim
 from .provenance import _loadavg, _now, environment_info
 from .worker import _store, run_unit
 from .progress import SweepReport, _Progress, _stored_status, _update_manifest
@@ -66,19 +67,43 @@ def run_sweep(out, profile="paper", *, systems=None, methods=None, targets=None,
     Returns
     -------
     SweepReport
+
+    Raises
+    ------
+    TypeError, ValueError
+        For a count (`n_seeds`, `n_eval_runs`, `seeds_per_unit`, `workers`)
+        that is not a positive int, non-finite or non-positive target
+        magnitudes, an unknown engine, profile, system or method.
+
+    Notes
+    -----
+    Several sweeps may run into one folder at once (or a sweep may be
+    started again while one runs): each run is claimed in
+    ``OUT/claims/<run id>.claim`` before it starts, so the sweeps share the
+    runs and none is done twice. Claims of dead processes are taken over.
     """
     t_start = time.perf_counter()
+    if not isinstance(out, (str, os.PathLike)):
+        raise TypeError(f"out must be a folder path, got {type(out).__name__}")
     out = os.path.abspath(os.fspath(out))
     profile = get_profile(profile)
     changes = {}
     if n_seeds is not None:
-        changes["n_seeds"] = int(n_seeds)
+        changes["n_seeds"] = as_positive_int(n_seeds, "n_seeds")
     if options:
+        if not isinstance(options, dict):
+            raise TypeError(f"options must be a dict, got {type(options).__name__}")
         changes["options"] = dict(options)
     if n_eval_runs is not None:
-        changes["n_eval_runs"] = int(n_eval_runs)
+        changes["n_eval_runs"] = as_positive_int(n_eval_runs, "n_eval_runs")
     if seeds_per_unit is not None:
-        changes["seeds_per_unit"] = int(seeds_per_unit)
+        changes["seeds_per_unit"] = as_positive_int(seeds_per_unit, "seeds_per_unit")
+    if workers is not None:
+        workers = as_positive_int(workers, "workers")
+    if save_seed is not None:
+        as_seed(save_seed, "save_seed")
+    if targets is not None:
+        targets = _check_targets(targets)
     if changes:
         profile = profile.replace(**changes)
     if engine not in ("local", "dask"):
@@ -92,6 +117,12 @@ def run_sweep(out, profile="paper", *, systems=None, methods=None, targets=None,
     pending = [r for r in runs if r.run_id not in stored
                or (retry_failed and stored[r.run_id] != "ok")]
     report = SweepReport(out, n_planned=len(runs), n_skipped=len(runs) - len(pending))
+    held = []
+    if not shared_dir:
+        # Workers cannot see the folder, so this process claims for them.
+        held = [r for r in pending if claim_run(out, r.run_id)]
+        report.n_elsewhere = len(pending) - len(held)
+        pending = held
     units = plan_units(pending, profile.seeds_per_unit)
     if workers is None:
         workers = max(1, min(os.cpu_count() or 1, len(units)))
@@ -103,14 +134,14 @@ def run_sweep(out, profile="paper", *, systems=None, methods=None, targets=None,
     env = environment_info()
     session = {"session_id": f"{_now()}-{os.getpid()}", "command": command, "started": _now(),
                "engine": engine, "address": address, "workers": workers,
-               "host": socket.gethostname(),
+               "host": socket.gethostname(), "pid": os.getpid(), "host_tag": _host_tag(),
                "machine": env["machine"], "versions": env["versions"], "git": env["git"],
                "load_average_start": _loadavg(), "n_planned": len(runs),
                "n_skipped": report.n_skipped, "n_pending": len(pending), "n_units": len(units),
                "status": "running", "wall_time": 0.0}
     _update_manifest(out, profile, selection, session)
 
-    prog = _Progress(out, units, progress and bool(pending), log)
+    prog = _Progress(out, units, progress and bool(pending), log, session=session["session_id"])
     executor = None
     status = "interrupted"
     try:
@@ -123,7 +154,9 @@ def run_sweep(out, profile="paper", *, systems=None, methods=None, targets=None,
                 executor = _InProcess(prog)
             writer_out = out if shared_dir else None
             futures = {executor.submit(run_unit, u, writer_out, save_seed=save_seed,
-                                       return_controllers=not shared_dir): u for u in units}
+                                       return_controllers=not shared_dir, claim=shared_dir,
+                                       retry_failed=retry_failed,
+                                       session=session["session_id"]): u for u in units}
             remaining = dict(futures)
             last_manifest = time.perf_counter()
             while remaining:
@@ -144,7 +177,11 @@ def run_sweep(out, profile="paper", *, systems=None, methods=None, targets=None,
                     for rec, blob in results:
                         if not shared_dir:
                             _store(out, rec, blob)
+                            release_claim(out, rec["id"])
                         prog.record(rec)
+                    done = {rec["id"] for rec, _ in results}
+                    # Runs the worker left to another live sweep (or found finished).
+                    report.n_elsewhere += sum(r.run_id not in done for r in unit.runs)
                     session["wall_time"] = time.perf_counter() - t_start
                     _update_manifest(out, profile, selection, session)
                     last_manifest = time.perf_counter()
@@ -161,15 +198,34 @@ def run_sweep(out, profile="paper", *, systems=None, methods=None, targets=None,
                 executor.shutdown(kill=kill)
             except Exception:          # pragma: no cover - best effort on the way out
                 pass
+        for r in held:
+            release_claim(out, r.run_id)
         prog.poll()
         prog.close()
         report.n_ok, report.n_failed = prog.n_ok, prog.n_failed
         report.wall_time = time.perf_counter() - t_start
         session.update(status=status, finished=_now(), wall_time=report.wall_time,
                        load_average_end=_loadavg(), n_ok=report.n_ok, n_failed=report.n_failed,
-                       n_lost=report.n_lost)
+                       n_lost=report.n_lost, n_elsewhere=report.n_elsewhere)
         try:
             _update_manifest(out, profile, selection, session)
         except Exception:              # pragma: no cover
             pass
     return report
+
+
+def _check_targets(targets):
+    import math
+    out = []
+    for t in targets:
+        try:
+            a, g = (float(v) for v in t)
+        except (TypeError, ValueError):
+            raise TypeError(f"targets must be (abs, arg) pairs of numbers, got {t!r}") from None
+        if not (math.isfinite(a) and math.isfinite(g)) or a <= 0:
+            raise ValueError(f"targets: each (abs, arg) needs a finite abs > 0 and a finite arg, "
+                             f"got {t!r}")
+        out.append((a, g))
+    if not out:
+        raise ValueError("targets must not be empty")
+    return out

@@ -1,5 +1,7 @@
 """The worker: one task unit designs and evaluates its runs and stores each record."""
 
+import dataclasses
+import functools
 import os
 import socket
 import tempfile
@@ -11,7 +13,7 @@ import numpy as np
 
 
 from .profiles import _CONTROLLERS, _RUNS
-from .store import _dumps, _json_safe, write_atomic
+from .store import _dumps, _json_safe, claim_run, read_record, release_claim, write_atomic
 from .provenance import _now, environment_info
 
 __all__ = ['run_unit']
@@ -70,9 +72,9 @@ def _training_summary(ctrl, n_points=50):
     return out
 
 
-def _base_record(run, unit_name):
+def _base_record(run, unit_name, session=None):
     env = environment_info()
-    return {"id": run.run_id, "config": run.config, "profile": run.profile,
+    return {"id": run.run_id, "session": session, "config": run.config, "profile": run.profile,
             "system": run.system, "method": run.method, "seed": run.seed,
             "target": {"abs": run.abs_lambda, "arg": run.arg_lambda,
                        "poles": [[p.real, p.imag] for p in run.poles]},
@@ -81,8 +83,8 @@ def _base_record(run, unit_name):
             "git_dirty": env["git"]["dirty"], "machine": env["machine"]}
 
 
-def _failed_record(run, unit_name, stage, exc_text):
-    rec = _base_record(run, unit_name)
+def _failed_record(run, unit_name, stage, exc_text, session=None):
+    rec = _base_record(run, unit_name, session)
     lines = [ln for ln in exc_text.strip().splitlines() if ln.strip()]
     rec.update(status="failed", stage=stage, error=lines[-1] if lines else "", traceback=exc_text)
     return rec
@@ -133,8 +135,23 @@ def _watch_parent(parent_pid):
     _watchdog.append(t)
 
 
+def _claim_runs(unit, out, retry_failed):
+    """The runs of `unit` this process claims: not claimed by a live process, not already done."""
+    mine = []
+    for r in unit.runs:
+        if not claim_run(out, r.run_id):
+            continue
+        path = os.path.join(out, _RUNS, r.run_id + ".json")
+        rec = read_record(path) if os.path.exists(path) else None
+        if rec is not None and (rec["status"] == "ok" or not retry_failed):
+            release_claim(out, r.run_id)      # another sweep finished it meanwhile
+            continue
+        mine.append(r)
+    return mine
+
+
 def run_unit(unit, out=None, *, save_seed=0, on_record=None, return_controllers=False,
-             parent_pid=None):
+             parent_pid=None, claim=False, retry_failed=False, session=None):
     """Design and evaluate every run of a task unit; the worker function of the sweep.
 
     Each method of the unit is one :func:`design_many` call over all its runs
@@ -155,6 +172,13 @@ def run_unit(unit, out=None, *, save_seed=0, on_record=None, return_controllers=
         caller, not this worker, writes the files).
     parent_pid : int, optional
         In a local pool worker: the sweep's pid; the worker exits if it dies.
+    claim : bool, default False
+        With `out`: claim each run first (:func:`~koopman_place.experiments.store.claim_run`)
+        and leave out the runs another live sweep holds or has finished.
+    retry_failed : bool, default False
+        With `claim`: a run stored as failed is done again (else it counts as done).
+    session : str, optional
+        The sweep session's id, stored in each record.
 
     Returns
     -------
@@ -168,7 +192,13 @@ def run_unit(unit, out=None, *, save_seed=0, on_record=None, return_controllers=
     n_threads = torch.get_num_threads()
     torch.set_num_threads(1)
     results = []
+    claimed = []
+    emit = functools.partial(_emit, out, on_record=on_record,
+                             return_controllers=return_controllers, release=bool(claim))
     try:
+        if claim and out is not None:
+            claimed = _claim_runs(unit, out, retry_failed)
+            unit = dataclasses.replace(unit, runs=claimed)
         plant = _plant(unit.system)
         sn_fits = {}
         for method in unit.methods:
@@ -183,8 +213,7 @@ def run_unit(unit, out=None, *, save_seed=0, on_record=None, return_controllers=
             except Exception:
                 tb = traceback.format_exc()
                 for r in runs:
-                    results.append(_emit(out, _failed_record(r, unit.name, "design", tb), None,
-                                         on_record, return_controllers))
+                    results.append(emit(_failed_record(r, unit.name, "design", tb, session), None))
                 continue
             design_wall = time.perf_counter() - t0
             if any(c.info.get("stop_reason") == "interrupted" for c in ctrls):
@@ -198,14 +227,18 @@ def run_unit(unit, out=None, *, save_seed=0, on_record=None, return_controllers=
                 try:
                     err = np.asarray(ctrl.evaluate(n_runs=r.n_eval_runs, seed=r.eval_seed,
                                                    per_run=True), dtype=float)
+                    if err.size == 0 or not np.isfinite(err).all():
+                        raise FloatingPointError(
+                            f"the evaluation gave {err.size} errors, "
+                            f"{int(np.count_nonzero(~np.isfinite(err)))} of them non-finite: "
+                            f"a finished run needs a finite MAE")
                     blob = _controller_bytes(ctrl) if r.seed == save_seed else None
                 except Exception:
-                    results.append(_emit(out, _failed_record(r, unit.name, "evaluation",
-                                                             traceback.format_exc()),
-                                         None, on_record, return_controllers))
+                    results.append(emit(_failed_record(r, unit.name, "evaluation",
+                                                       traceback.format_exc(), session), None))
                     continue
                 eval_wall = time.perf_counter() - t1
-                rec = _base_record(r, unit.name)
+                rec = _base_record(r, unit.name, session)
                 # The batch's wall time shared equally: info["wall_time"] is not
                 # computed the same way by every method.
                 design_share = design_wall / len(runs)
@@ -216,16 +249,20 @@ def run_unit(unit, out=None, *, save_seed=0, on_record=None, return_controllers=
                            batch_size=len(runs), batch_wall_time=design_wall,
                            sn_fit_reused=reused if method == "koopman" else None,
                            training=_training_summary(ctrl))
-                results.append(_emit(out, rec, blob, on_record, return_controllers))
+                results.append(emit(rec, blob))
     finally:
         torch.set_num_threads(n_threads)
+        for r in claimed:
+            release_claim(out, r.run_id)
     return results
 
 
-def _emit(out, record, blob, on_record, return_controllers):
+def _emit(out, record, blob, *, on_record, return_controllers, release=False):
     record = _json_safe(record)
     if out is not None:
         _store(out, record, blob)
+        if release:
+            release_claim(out, record["id"])
     elif blob is not None:
         record["controller"] = os.path.join(_CONTROLLERS, record["id"] + ".npz")
     if on_record is not None:
