@@ -136,9 +136,9 @@ class PolePlacementController:
         T = as_positive_int(T, "T")
         if T < 2:
             raise ValueError(f"T must be at least 2 samples, got {T}")
-        if dmd and T <= self.options.delay:
-            raise ValueError(f"T must exceed the design's delay ({self.options.delay}) for the "
-                             f"Hankel DMD estimate, got {T}")
+        if dmd and T < self.options.delay + self.K:
+            raise ValueError(f"T must be at least delay + K = {self.options.delay} + {self.K} "
+                             f"for the rank-{self.K} Hankel DMD estimate, got {T}")
         return T
 
     @staticmethod

@@ -157,6 +157,46 @@ def _stored_status(out):
 
 
 def _update_manifest(out, profile, selection, session):
+    # Two sweeps into one folder update the manifest in turn, so that
+    # neither drops the other's session.
+    with _manifest_lock(out):
+        _update_manifest_locked(out, profile, selection, session)
+
+
+class _manifest_lock:
+    def __init__(self, out, timeout=30.0):
+        self.path = os.path.join(out, _MANIFEST + ".lock")
+        self.timeout = timeout
+        self.held = False
+
+    def __enter__(self):
+        t0 = time.time()
+        while True:
+            try:
+                os.close(os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+                self.held = True
+                return self
+            except FileExistsError:
+                try:
+                    if time.time() - os.stat(self.path).st_mtime > self.timeout:
+                        os.remove(self.path)          # left by a killed process
+                        continue
+                except OSError:
+                    continue
+                if time.time() - t0 > self.timeout:
+                    return self                       # best effort: write unlocked
+                time.sleep(0.02)
+
+    def __exit__(self, *exc):
+        if self.held:
+            try:
+                os.remove(self.path)
+            except FileNotFoundError:
+                pass
+        return False
+
+
+def _update_manifest_locked(out, profile, selection, session):
     manifest = read_manifest(out)
     manifest.setdefault("schema", _SCHEMA)
     manifest.setdefault("created", _now())
