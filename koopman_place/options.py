@@ -139,7 +139,7 @@ class DesignOptions:
         if not 0 < self.gamma <= 1:
             raise ValueError(f"gamma must lie in (0, 1], got {self.gamma}")
         if self.sigma is not None:
-            if isinstance(self.sigma, (str, bytes)) or isinstance(self.sigma, bool):
+            if isinstance(self.sigma, (str, bytes, bool)):
                 raise TypeError(f"sigma must be a positive number, an array of them or None, "
                                 f"got {type(self.sigma).__name__}")
             try:

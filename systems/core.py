@@ -419,16 +419,29 @@ class ControlSystem:
         try:
             xf = np.asarray(F(x0=x.T, p=u.T)["xf"]).reshape(self.n_states, n).T
         except RuntimeError as exc:
+            run = self._first_failing_run(x, u)
+            which = f"in one of {n} run(s)" if run is None else f"in run {run}"
             raise SimulationError(
-                f"CVODES failed to integrate {self.name!r}{at} in one of {n} run(s) "
+                f"CVODES failed to integrate {self.name!r}{at} {which} "
                 f"(diverging or non-finite dynamics?): {str(exc).splitlines()[-1][:300]}",
-                step=t) from None
+                run=run, step=t) from None
         bad = ~np.isfinite(xf).all(axis=1)
         if bad.any():
             r = int(np.argmax(bad))
             raise SimulationError(f"the state of {self.name!r} went non-finite in run {r}{at} "
                                   f"(diverging or NaN dynamics)", run=r, step=t)
         return self.clip_state(xf)
+
+    def _first_failing_run(self, x, u):
+        """On the error path only: integrate run by run to name the one CVODES fails on."""
+        for r in range(x.shape[0]):
+            try:
+                xf = np.asarray(self._cvodes(x0=x[r], p=u[r])["xf"], dtype=float)
+            except RuntimeError:
+                return r
+            if not np.isfinite(xf).all():
+                return r
+        return None
 
     def sample_initial_states(self, n_runs, seed=None):
         """Draw `n_runs` initial states uniformly from the initial-state box, ``(N, n)``."""

@@ -11,6 +11,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import time
 import warnings
 
 import casadi as ca
@@ -20,19 +21,18 @@ import pytest
 import koopman_place as kp
 import systems
 from koopman_place import DesignOptions, cli
-from koopman_place.experiments import read_records, run_sweep
-from koopman_place.experiments import store
+from koopman_place.experiments import read_records, run_sweep, store
 from koopman_place.simulator import FastSimulator
 from systems import SimulationError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 POLES = [0.9, 0.8]
-TINY = dict(n_sequences=5, T=50)
+TINY = {"n_sequences": 5, "T": 50}
 
 
 def _dead_pid():
     return int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                              capture_output=True, text=True).stdout)
+                              capture_output=True, text=True, check=True).stdout)
 
 
 @pytest.fixture(scope="module")
@@ -118,6 +118,30 @@ def test_bad_option_refused_before_any_work(plant, options, exc, pattern):
         kp.design_pole_placement(plant, POLES, method="sn", **options)
 
 
+@pytest.mark.parametrize("args, exc, pattern", [
+    (("vanderpol", POLES), TypeError, "system"),
+    ((None, POLES), TypeError, "system"),
+    (("plant", "abc"), TypeError, "poles"),
+    (("plant", [0.5j]), ValueError, "poles"),
+    (("plant", [np.nan, 0.5]), ValueError, "poles"),
+    (("plant", []), ValueError, "poles"),
+    (("plant", POLES, "bogus"), ValueError, "method"),
+    (("plant", POLES, 3), (TypeError, ValueError), "method"),
+])
+def test_bad_design_arguments(plant, args, exc, pattern):
+    args = tuple(plant if a == "plant" else a for a in args[:1]) + args[1:]
+    with pytest.raises(exc, match=pattern):
+        kp.design_pole_placement(*args, **TINY)
+
+
+@pytest.mark.parametrize("jobs, exc, pattern", [([], ValueError, "jobs"), (3, TypeError, "jobs"),
+                                                ([(POLES,)], ValueError, "jobs"),
+                                                ([(POLES, 0), ([0.9], 1)], ValueError, "poles")])
+def test_bad_jobs(plant, jobs, exc, pattern):
+    with pytest.raises(exc, match=pattern):
+        kp.design_many(plant, jobs, "sl", **TINY)
+
+
 def test_good_edge_options_are_accepted():
     o = DesignOptions(max_epochs=0, patience=0, loss_weights=(1, 0, 0), sigma=[0.5],
                       max_cond=float("inf"), progress=None, callback=print)
@@ -143,25 +167,25 @@ def _x():
 
 
 PLANT_CASES = [
-    (dict(states=[1, 2]), TypeError, "states"),
-    (dict(states="x"), TypeError, "states"),
-    (dict(inputs=ca.SX.sym("u", 1) * 2), TypeError, "inputs"),
-    (dict(rhs=ca.SX.sym("x", 3)), ValueError, "rhs"),
-    (dict(rhs="x + u"), TypeError, "rhs"),
-    (dict(output="y"), TypeError, "output"),
-    (dict(output=3), TypeError, "output"),
-    (dict(output=[]), ValueError, "output"),
-    (dict(dt=0.0), ValueError, "dt"),
-    (dict(dt=-0.1), ValueError, "dt"),
-    (dict(dt="0.1"), TypeError, "dt"),
-    (dict(noise_std=-1.0), ValueError, "noise_std"),
-    (dict(rk4_substeps=0), ValueError, "rk4_substeps"),
-    (dict(rk4_substeps=True), ValueError, "rk4_substeps"),
-    (dict(state_bounds=(1, -1)), ValueError, "state_bounds"),
-    (dict(input_bounds=3.0), TypeError, "input_bounds"),
-    (dict(initial_state=(-20, 20)), ValueError, "initial_state"),
-    (dict(initial_state=((-1, -1), (1, 11))), ValueError, "initial_state"),
-    (dict(integrator_options="tight"), TypeError, "integrator_options"),
+    ({"states": [1, 2]}, TypeError, "states"),
+    ({"states": "x"}, TypeError, "states"),
+    ({"inputs": ca.SX.sym("u", 1) * 2}, TypeError, "inputs"),
+    ({"rhs": ca.SX.sym("x", 3)}, ValueError, "rhs"),
+    ({"rhs": "x + u"}, TypeError, "rhs"),
+    ({"output": "y"}, TypeError, "output"),
+    ({"output": 3}, TypeError, "output"),
+    ({"output": []}, ValueError, "output"),
+    ({"dt": 0.0}, ValueError, "dt"),
+    ({"dt": -0.1}, ValueError, "dt"),
+    ({"dt": "0.1"}, TypeError, "dt"),
+    ({"noise_std": -1.0}, ValueError, "noise_std"),
+    ({"rk4_substeps": 0}, ValueError, "rk4_substeps"),
+    ({"rk4_substeps": True}, ValueError, "rk4_substeps"),
+    ({"state_bounds": (1, -1)}, ValueError, "state_bounds"),
+    ({"input_bounds": 3.0}, TypeError, "input_bounds"),
+    ({"initial_state": (-20, 20)}, ValueError, "initial_state"),
+    ({"initial_state": ((-1, -1), (1, 11))}, ValueError, "initial_state"),
+    ({"integrator_options": "tight"}, TypeError, "integrator_options"),
 ]
 
 
@@ -170,8 +194,8 @@ PLANT_CASES = [
 def test_bad_plant_refused(change, exc, pattern):
     x = ca.SX.sym("x", 2)
     u = ca.SX.sym("u", 1)
-    kw = dict(states=x, inputs=u, rhs=ca.vertcat(x[1], -x[0] + u), state_bounds=(-10, 10),
-              input_bounds=(-1, 1), initial_state=(-1, 1))
+    kw = {"states": x, "inputs": u, "rhs": ca.vertcat(x[1], -x[0] + u), "state_bounds": (-10, 10),
+              "input_bounds": (-1, 1), "initial_state": (-1, 1)}
     kw.update(change)
     with pytest.raises(exc, match=pattern):
         systems.ControlSystem(**kw)
@@ -269,9 +293,9 @@ def test_fast_closed_loop_reports_run_and_step():
 def test_cvodes_failure_is_a_simulation_error(make):
     p = make()
     x0 = np.array([[0.1], [2.0]]) if make is _diverging else np.array([[0.5], [-0.5]])
-    with pytest.raises(SimulationError, match=r"step 0") as info:
+    with pytest.raises(SimulationError, match=r"step 0.* run 1") as info:
         p.simulate(x0, np.zeros((2, 9, 1)))
-    assert isinstance(info.value, RuntimeError) and info.value.step == 0
+    assert isinstance(info.value, RuntimeError) and (info.value.run, info.value.step) == (1, 0)
 
 
 def test_finite_runs_still_clip_to_the_state_bound():
@@ -283,30 +307,30 @@ def test_finite_runs_still_clip_to_the_state_bound():
 # ------------------------------------------------------------- controller
 
 CONTROLLER_CASES = [
-    ("evaluate", dict(n_runs=0), ValueError, "n_runs"),
-    ("evaluate", dict(n_runs=-3), ValueError, "n_runs"),
-    ("evaluate", dict(n_runs=2.0), TypeError, "n_runs"),
-    ("evaluate", dict(n_runs=True), TypeError, "n_runs"),
-    ("evaluate", dict(integrator="bogus"), ValueError, "integrator"),
-    ("evaluate", dict(integrator=None), ValueError, "integrator"),
-    ("evaluate", dict(seed=-1), ValueError, "seed"),
-    ("evaluate", dict(seed="a"), TypeError, "seed"),
-    ("evaluate", dict(T=0), ValueError, "T"),
-    ("evaluate", dict(T=4), ValueError, "T"),
-    ("evaluate", dict(T=6), ValueError, "T"),
-    ("evaluate", dict(T=20.5), TypeError, "T"),
-    ("simulate", dict(T=1), ValueError, "T"),
-    ("simulate", dict(T="10"), TypeError, "T"),
-    ("simulate", dict(n_runs=0), ValueError, "n_runs"),
-    ("simulate", dict(x0=0), ValueError, "x0"),
-    ("simulate", dict(x0=True), TypeError, "x0"),
-    ("simulate", dict(x0=np.zeros((2, 2)), n_runs=3), ValueError, "n_runs"),
-    ("simulate", dict(integrator="rk45"), ValueError, "integrator"),
-    ("simulate", dict(noise="yes"), TypeError, "noise"),
-    ("simulate", dict(seed=1.5), TypeError, "seed"),
-    ("eigvals", dict(n_runs=0), ValueError, "n_runs"),
-    ("eigvals", dict(T=3), ValueError, "T"),
-    ("eigvals", dict(seed=-5), ValueError, "seed"),
+    ("evaluate", {"n_runs": 0}, ValueError, "n_runs"),
+    ("evaluate", {"n_runs": -3}, ValueError, "n_runs"),
+    ("evaluate", {"n_runs": 2.0}, TypeError, "n_runs"),
+    ("evaluate", {"n_runs": True}, TypeError, "n_runs"),
+    ("evaluate", {"integrator": "bogus"}, ValueError, "integrator"),
+    ("evaluate", {"integrator": None}, ValueError, "integrator"),
+    ("evaluate", {"seed": -1}, ValueError, "seed"),
+    ("evaluate", {"seed": "a"}, TypeError, "seed"),
+    ("evaluate", {"T": 0}, ValueError, "T"),
+    ("evaluate", {"T": 4}, ValueError, "T"),
+    ("evaluate", {"T": 6}, ValueError, "T"),
+    ("evaluate", {"T": 20.5}, TypeError, "T"),
+    ("simulate", {"T": 1}, ValueError, "T"),
+    ("simulate", {"T": "10"}, TypeError, "T"),
+    ("simulate", {"n_runs": 0}, ValueError, "n_runs"),
+    ("simulate", {"x0": 0}, ValueError, "x0"),
+    ("simulate", {"x0": True}, TypeError, "x0"),
+    ("simulate", {"x0": np.zeros((2, 2)), "n_runs": 3}, ValueError, "n_runs"),
+    ("simulate", {"integrator": "rk45"}, ValueError, "integrator"),
+    ("simulate", {"noise": "yes"}, TypeError, "noise"),
+    ("simulate", {"seed": 1.5}, TypeError, "seed"),
+    ("eigvals", {"n_runs": 0}, ValueError, "n_runs"),
+    ("eigvals", {"T": 3}, ValueError, "T"),
+    ("eigvals", {"seed": -5}, ValueError, "seed"),
 ]
 
 
@@ -357,7 +381,7 @@ def saved(ctrl, tmp_path_factory):
 
 
 def _npz_with_meta(saved, change):
-    folder, path = saved
+    path = saved[1]
     with np.load(path) as z:
         arrays = {k: z[k] for k in z.files}
     meta = json.loads(arrays["meta"].tobytes().decode())
@@ -523,17 +547,17 @@ def test_table_survives_damaged_records(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("kwargs, exc, pattern", [
-    (dict(n_eval_runs=0), ValueError, "n_eval_runs"),
-    (dict(n_seeds=0), ValueError, "n_seeds"),
-    (dict(n_seeds=1.5), TypeError, "n_seeds"),
-    (dict(workers=0), ValueError, "workers"),
-    (dict(seeds_per_unit=0), ValueError, "seeds_per_unit"),
-    (dict(targets=[(float("nan"), 0.1)]), ValueError, "targets"),
-    (dict(targets=[(0.0, 0.1)]), ValueError, "targets"),
-    (dict(targets=[("a", "b")]), TypeError, "targets"),
-    (dict(options={"horizon": 0}), ValueError, "horizon"),
-    (dict(engine="slurm"), ValueError, "engine"),
-    (dict(save_seed=-1), ValueError, "save_seed"),
+    ({"n_eval_runs": 0}, ValueError, "n_eval_runs"),
+    ({"n_seeds": 0}, ValueError, "n_seeds"),
+    ({"n_seeds": 1.5}, TypeError, "n_seeds"),
+    ({"workers": 0}, ValueError, "workers"),
+    ({"seeds_per_unit": 0}, ValueError, "seeds_per_unit"),
+    ({"targets": [(float("nan"), 0.1)]}, ValueError, "targets"),
+    ({"targets": [(0.0, 0.1)]}, ValueError, "targets"),
+    ({"targets": [("a", "b")]}, TypeError, "targets"),
+    ({"options": {"horizon": 0}}, ValueError, "horizon"),
+    ({"engine": "slurm"}, ValueError, "engine"),
+    ({"save_seed": -1}, ValueError, "save_seed"),
 ])
 def test_bad_sweep_argument(tmp_path, kwargs, exc, pattern):
     with pytest.raises(exc, match=pattern):
@@ -575,7 +599,7 @@ def test_claims_are_exclusive_and_stale_ones_are_taken_over(tmp_path):
     assert store.claim_run(out, "b")                                   # dead: taken over
     assert json.loads(path.read_text())["pid"] == os.getpid()
     other = {"pid": 1, "host": "elsewhere", "host_tag": "00000000"}
-    path.write_text(json.dumps({**other, "time": __import__("time").time()}))
+    path.write_text(json.dumps({**other, "time": time.time()}))
     assert not store.claim_run(out, "b")                               # fresh, other host
     path.write_text(json.dumps({**other, "time": 0.0}))
     assert store.claim_run(out, "b")                                   # timed out
@@ -612,10 +636,10 @@ def test_two_concurrent_sweeps_share_the_work(tmp_path):
     procs = [subprocess.Popen([sys.executable, str(script), str(out), str(i)], env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for i in range(2)]
-    deadline = __import__("time").time() + 120
+    deadline = time.time() + 120
     while not all((out / f"ready-{i}").exists() for i in range(2)):
-        assert __import__("time").time() < deadline, [p.poll() for p in procs]
-        __import__("time").sleep(0.05)
+        assert time.time() < deadline, [p.poll() for p in procs]
+        time.sleep(0.05)
     (out / "go").touch()
     reports = []
     for p in procs:
