@@ -85,12 +85,17 @@ def test_engine_passes_matching():
 
 def test_training_reward_uses_config_matching(monkeypatch):
     seen = []
-    real = engine.eigenvalue_error
+    real, real_fast = engine.eigenvalue_error, engine._eigenvalue_error_unchecked
 
     def spy(target, estimated, matching="nearest"):
         seen.append(matching)
         return real(target, estimated, matching=matching)
+
+    def spy_fast(target, estimated, matching="nearest"):
+        seen.append(matching)
+        return real_fast(target, estimated, matching)
     monkeypatch.setattr(engine, "eigenvalue_error", spy)
+    monkeypatch.setattr(engine, "_eigenvalue_error_unchecked", spy_fast)
     plant = systems.vanderpol()
     d = linearization_design(plant, [0.9, 0.8])
     policy = d.policy()

@@ -58,10 +58,11 @@ def test_eval_seed_pairs_methods_and_targets():
 
 def test_units_group_methods_and_put_the_largest_first():
     runs = plan_runs("quick")
-    assert len(runs) == 4 * 6 * 5 * 5
+    assert len(runs) == 4 * 6 * 7 * 5
     units = plan_units(runs, seeds_per_unit=5)
-    assert len(units) == 4 * 3
-    assert sorted({u.methods for u in units}) == [("rl",), ("sl", "linearize"), ("sn", "koopman")]
+    assert len(units) == 4 * 4
+    assert sorted({u.methods for u in units}) == [("rl",), ("rl-pathwise",), ("sl", "linearize"),
+                                                  ("sn", "koopman", "pathwise")]
     costs = [u.cost for u in units]
     assert costs == sorted(costs, reverse=True)
     assert units[0].system == "rossler"
@@ -100,7 +101,9 @@ def test_stale_temp_files_are_ignored_and_cleaned(tmp_path):
     live = runs / f".tmp.{os.getpid()}.{host}.def.part"
     stale.write_text('{"id": "half-writ')
     live.write_text('{"id": "being written')
-    (runs / "x.json").write_text(json.dumps({"id": "x", "status": "ok"}))
+    (runs / "x.json").write_text(json.dumps({"id": "x", "status": "ok", "system": "vanderpol",
+                                             "method": "sl", "seed": 0, "mae": 0.1,
+                                             "target": {"abs": 1.0, "arg": 0.1}}))
     assert [r["id"] for r in read_records(str(tmp_path))] == ["x"]
     assert clean_stale_temp_files(str(tmp_path)) == 1
     assert not stale.exists() and live.exists()

@@ -156,7 +156,10 @@ def _run_costs(system, options):
     data = 0.35 * (o.n_sequences / 50) * (o.T / 200)
     fit = 0.8 * (o.n_sequences / 50) * (o.pretrain_epochs / 100) * (o.T / 200)
     pg = (o.max_epochs / 1000) * (o.T / 200) * _SYSTEM_COST.get(system, 1.0)
-    costs = {"sl": data, "linearize": 0.05, "sn": data + fit, "koopman": 1.6 * pg, "rl": 2.2 * pg}
+    # Pathwise training: at most pathwise_steps steps of about 4 REINFORCE epochs each.
+    pw = 4 * (o.pathwise_steps / 1000) * (o.T / 200) * _SYSTEM_COST.get(system, 1.0)
+    costs = {"sl": data, "linearize": 0.05, "sn": data + fit, "koopman": 1.6 * pg, "rl": 2.2 * pg,
+             "pathwise": pw, "rl-pathwise": pw}
     return costs
 
 

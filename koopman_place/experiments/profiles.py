@@ -12,7 +12,7 @@ __all__ = ['EVAL_SEED_OFFSET', 'METHOD_GROUPS', 'PROFILES', 'Profile', 'TARGETS'
 TARGETS = ((1.0, 0.0), (1.0, 0.1), (1.0, 0.2), (1.0, 0.3), (0.96, 0.2), (0.92, 0.2))
 
 #: Methods run together in one unit, in this order (koopman reuses the SN fits of sn).
-METHOD_GROUPS = (("sl", "linearize"), ("sn", "koopman"), ("rl",))
+METHOD_GROUPS = (("sl", "linearize"), ("sn", "koopman", "pathwise"), ("rl",), ("rl-pathwise",))
 
 #: Evaluation seed of experiment ``s``: ``EVAL_SEED_OFFSET + s``, for every method and target.
 EVAL_SEED_OFFSET = 10_000
@@ -24,6 +24,7 @@ _SCHEMA = 1
 _RUNS = "runs"
 _CONTROLLERS = "controllers"
 _MANIFEST = "sweep.json"
+_CLAIMS = "claims"
 _LOG = "sweep.log"
 _TMP_PREFIX = ".tmp."
 _TMP_SUFFIX = ".part"
@@ -55,6 +56,14 @@ class Profile:
     options: dict = dataclasses.field(default_factory=dict)
     seeds_per_unit: int = 5
     description: str = ""
+
+    def __post_init__(self):
+        from .._validation import as_positive_int
+        as_positive_int(self.n_seeds, "n_seeds")
+        as_positive_int(self.n_eval_runs, "n_eval_runs")
+        as_positive_int(self.seeds_per_unit, "seeds_per_unit")
+        if not isinstance(self.options, dict):
+            raise TypeError(f"options must be a dict, got {type(self.options).__name__}")
 
     def design_options(self):
         """The resolved :class:`DesignOptions` (defaults filled in)."""

@@ -10,7 +10,7 @@ import time
 
 from .profiles import EVAL_SEED_OFFSET, _LOG, _MANIFEST, _RUNS, _SCHEMA
 from .planning import _run_costs
-from .store import _json_safe, read_manifest, read_records, write_atomic
+from .store import _json_safe, read_manifest, read_records, record_problem, write_atomic
 from .provenance import _hms, _now
 
 __all__ = ['SweepReport', 'format_run_line']
@@ -47,6 +47,9 @@ class SweepReport:
         Runs finished and failed in this call.
     n_lost : int
         Runs of units that did not return (a worker died); rerun to resume.
+    n_elsewhere : int
+        Runs left to another sweep running into the same folder (claimed by
+        it), or finished by it in the meantime.
     wall_time : float
         Seconds of this call.
     """
@@ -57,6 +60,7 @@ class SweepReport:
     n_ok: int = 0
     n_failed: int = 0
     n_lost: int = 0
+    n_elsewhere: int = 0
     wall_time: float = 0.0
     errors: list = dataclasses.field(default_factory=list)
 
@@ -68,8 +72,9 @@ class SweepReport:
 class _Progress:
     """Progress bar over runs, plus a log line per run (stderr and ``OUT/sweep.log``)."""
 
-    def __init__(self, out, units, show, log):
+    def __init__(self, out, units, show, log, session=None):
         self.out = out
+        self.session = session
         # Estimated cost of each run: the ETA weighs runs by it, since the
         # costly units are scheduled first and runs arrive in bursts.
         self.cost = {}
@@ -131,9 +136,13 @@ class _Progress:
                 continue
             try:
                 with open(os.path.join(folder, name)) as fh:
-                    self.record(json.load(fh))
+                    rec = json.load(fh)
             except (OSError, ValueError):
-                pass
+                continue
+            # Another sweep into the same folder writes records too: count ours only.
+            if record_problem(rec, rid) is None and (self.session is None
+                                                      or rec.get("session") == self.session):
+                self.record(rec)
 
     def close(self):
         if self.bar is not None:
@@ -148,6 +157,46 @@ def _stored_status(out):
 
 
 def _update_manifest(out, profile, selection, session):
+    # Two sweeps into one folder update the manifest in turn, so that
+    # neither drops the other's session.
+    with _manifest_lock(out):
+        _update_manifest_locked(out, profile, selection, session)
+
+
+class _manifest_lock:
+    def __init__(self, out, timeout=30.0):
+        self.path = os.path.join(out, _MANIFEST + ".lock")
+        self.timeout = timeout
+        self.held = False
+
+    def __enter__(self):
+        t0 = time.time()
+        while True:
+            try:
+                os.close(os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+                self.held = True
+                return self
+            except FileExistsError:
+                try:
+                    if time.time() - os.stat(self.path).st_mtime > self.timeout:
+                        os.remove(self.path)          # left by a killed process
+                        continue
+                except OSError:
+                    continue
+                if time.time() - t0 > self.timeout:
+                    return self                       # best effort: write unlocked
+                time.sleep(0.02)
+
+    def __exit__(self, *exc):
+        if self.held:
+            try:
+                os.remove(self.path)
+            except FileNotFoundError:
+                pass
+        return False
+
+
+def _update_manifest_locked(out, profile, selection, session):
     manifest = read_manifest(out)
     manifest.setdefault("schema", _SCHEMA)
     manifest.setdefault("created", _now())
