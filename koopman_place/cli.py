@@ -135,6 +135,12 @@ def build_parser():
     t.add_argument("--profile", metavar="NAME", help="use only the results of this profile")
     t.add_argument("--results-md", metavar="FILE",
                    help="also write the full RESULTS.md document to FILE")
+    t.add_argument("--one-to-one", metavar="DIR2", dest="one_to_one",
+                   help="RESULTS.md: add Table 2 from the results of the one-to-one sweep "
+                        "(profile paper-one-to-one) in DIR2")
+    t.add_argument("--multi-input", metavar="DIR3", dest="multi",
+                   help="RESULTS.md: add the multi-input table from the results in DIR3 "
+                        "(profile multi)")
     t.add_argument("--discussion", metavar="FILE",
                    help="human-written discussion copied into RESULTS.md (default: "
                         "DIR/discussion.md, if it exists)")
@@ -251,10 +257,18 @@ def _table(args):
     if args.results_md:
         cmd = (f"koopman-place table {shlex.quote(args.dir)} --results-md "
                f"{shlex.quote(args.results_md)}"
+               + (f" --one-to-one {shlex.quote(args.one_to_one)}" if args.one_to_one else "")
+               + (f" --multi-input {shlex.quote(args.multi)}" if args.multi else "")
                + (f" --discussion {shlex.quote(args.discussion)}" if args.discussion else "")
                + (f" --profile {shlex.quote(args.profile)}" if args.profile else ""))
-        _write(args.results_md, tables.results_markdown(args.dir, discussion=args.discussion,
-                                                        command=cmd, profile=args.profile))
+        for extra in (args.one_to_one, args.multi):
+            if extra is not None and not os.path.isdir(os.path.join(extra, "runs")):
+                print(f"koopman-place: error: {extra} holds no results (no runs/ folder)",
+                      file=sys.stderr)
+                return 2
+        _write(args.results_md, tables.results_markdown(
+            args.dir, discussion=args.discussion, command=cmd, profile=args.profile,
+            one_to_one=args.one_to_one, multi=args.multi))
     return 0
 
 

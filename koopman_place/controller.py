@@ -10,7 +10,8 @@ import torch
 from . import export, persistence
 from ._validation import as_positive_int, as_seed
 from .acker import acker_np
-from .dmd import eigenvalue_error, hankel_dmd_eigvals
+from .diagnostics import degenerate_runs
+from .dmd import MATCHINGS, eigenvalue_error, hankel_dmd_eigvals
 from .engine import closed_loop_runs, evaluate_policies
 from .options import DesignOptions
 from .policies import policy_from_state
@@ -190,7 +191,8 @@ class PolePlacementController:
         Y, U, X = closed_loop_runs(self.plant, self.policy, x0, T, ey=ey)
         return Y, self.plant.clip_input(U), X
 
-    def evaluate(self, n_runs=50, seed=123, per_run=False, T=None, integrator="fast"):
+    def evaluate(self, n_runs=50, seed=123, per_run=False, T=None, integrator="fast",
+                 matching=None):
         """Eigenvalue error of deterministic closed-loop runs (the paper's MAE).
 
         Each run's eigenvalues are estimated by Hankel DMD (delay of the
@@ -207,6 +209,9 @@ class PolePlacementController:
             Return the ``(n_runs,)`` errors instead of their mean.
         T : int, optional
         integrator : {"fast", "cvodes"}
+        matching : {"nearest", "one-to-one"}, optional
+            Pole matching of the error; by default that of the design
+            (``options.matching``, the paper's "nearest" unless changed).
 
         Returns
         -------
@@ -216,7 +221,8 @@ class PolePlacementController:
         ------
         TypeError, ValueError
             For ``n_runs < 1``, a `seed` that is not an int in
-            ``[0, 2**63 - 1]``, ``T <= delay`` or an unknown `integrator`.
+            ``[0, 2**63 - 1]``, ``T <= delay``, an unknown `integrator` or
+            `matching`.
         systems.core.SimulationError
             If a closed-loop run goes non-finite.
         """
@@ -224,17 +230,42 @@ class PolePlacementController:
         n_runs = as_positive_int(n_runs, "n_runs")
         seed = as_seed(seed)
         integrator = self._check_integrator(integrator)
+        matching = self.options.matching if matching is None else matching
+        if matching not in MATCHINGS:
+            raise ValueError(f"matching must be one of {MATCHINGS}, got {matching!r}")
         if integrator == "fast":
             err = evaluate_policies(self.plant, self.policy, self.poles, n_runs=n_runs, seed=seed,
-                                    T=T, delay=self.options.delay)[0]
+                                    T=T, delay=self.options.delay, matching=matching)[0]
         else:
             # Same draws as the fast path: initial states, then measurement noise.
             rng = np.random.default_rng(seed)
             x0 = self.plant.sample_initial_states(n_runs, rng)
             Y, _, _ = self.plant.rollout(self, x0, T=T, seed=rng)
             lam = hankel_dmd_eigvals(Y, delay=self.options.delay, rank=self.K)
-            err = eigenvalue_error(self.poles, lam)
+            err = eigenvalue_error(self.poles, lam, matching=matching)
         return err if per_run else float(np.mean(err))
+
+    def evaluation_report(self, n_runs=50, seed=123, T=None):
+        """Both metrics and the degenerate runs of one set of deterministic closed-loop runs.
+
+        The runs are those of :meth:`evaluate` with the same `seed`.
+
+        Returns
+        -------
+        dict
+            ``errors``: ``{"nearest": (n_runs,), "one-to-one": (n_runs,)}``;
+            ``constant``, ``saturated``: ``(n_runs,)`` bool, from
+            :func:`koopman_place.diagnostics.degenerate_runs` (a constant run
+            scores 0 against a target at 1 under "nearest" matching).
+        """
+        T = self._check_T(T)
+        n_runs = as_positive_int(n_runs, "n_runs")
+        Y, U, X = self.simulate(n_runs, T=T, seed=as_seed(seed))
+        lam = hankel_dmd_eigvals(Y, delay=self.options.delay, rank=self.K)
+        errors = {m: np.asarray(eigenvalue_error(self.poles, lam, matching=m), dtype=float)
+                  for m in MATCHINGS}
+        deg = degenerate_runs(self.plant, Y, U, X)
+        return {"errors": errors, "constant": deg.constant, "saturated": deg.saturated}
 
     def eigvals(self, n_runs=50, seed=123, T=None):
         """Hankel DMD eigenvalues of deterministic closed-loop runs, ``(n_runs, K)``."""

@@ -100,7 +100,7 @@ def test_formats():
     assert "{\\bfseries" in tex
     assert "\\multicolumn" not in tables.format_latex(rows, paper=False)
     parsed = list(csv.DictReader(io.StringIO(tables.format_csv(rows))))
-    assert len(parsed) == 2 * 4
+    assert len(parsed) == 2 * len(tables.METHOD_ORDER)
     first = parsed[0]
     assert first["method"] == "koopman" and first["bold"] == "1" and first["n_seeds"] == "5"
     assert float(first["mae"]) == pytest.approx(np.mean(values["koopman"]), rel=1e-5)

@@ -7,7 +7,7 @@ import json
 import numpy as np
 
 
-from .profiles import EVAL_SEED_OFFSET, METHOD_GROUPS, TARGETS, _SCHEMA, _SYSTEM_COST, get_profile
+from .profiles import EVAL_SEED_OFFSET, METHOD_GROUPS, PAPER_SYSTEMS, TARGETS, _SCHEMA, _SYSTEM_COST, get_profile
 
 __all__ = ['RunSpec', 'Unit', 'eval_seed', 'plan_runs', 'plan_units', 'run_config', 'run_id', 'target_poles']
 
@@ -17,10 +17,20 @@ def eval_seed(seed):
     return EVAL_SEED_OFFSET + int(seed)
 
 
-def target_poles(abs_lambda, arg_lambda):
-    """The K = 2 pole set ``[lambda, conj(lambda)]`` of a target (``[1, 1]`` for lambda = 1)."""
-    lam = abs_lambda * np.exp(1j * arg_lambda)
-    return np.array([lam, np.conj(lam)])
+def target_poles(abs_lambda, arg_lambda, *more):
+    """The pole set of a target: ``[lambda, conj(lambda)]`` (``[1, 1]`` for lambda = 1).
+
+    A target of several pairs, ``(abs1, arg1, abs2, arg2, ...)`` (the
+    multi-input sweep), gives the union of their conjugate pairs.
+    """
+    values = (abs_lambda, arg_lambda) + tuple(more)
+    if len(values) % 2:
+        raise ValueError(f"a target is (abs, arg) pairs, got {values}")
+    out = []
+    for a, g in zip(values[::2], values[1::2]):
+        lam = a * np.exp(1j * g)
+        out += [lam, np.conj(lam)]
+    return np.array(out)
 
 
 def _canonical(obj):
@@ -42,9 +52,13 @@ def run_config(system, target, method, seed, profile):
     opts = profile.design_options().to_json()
     for key in ("progress", "callback"):
         opts.pop(key, None)
-    abs_lambda, arg_lambda = (float(v) for v in target)
-    return {"schema": _SCHEMA, "system": str(system),
-            "target": {"abs": abs_lambda, "arg": arg_lambda}, "method": method,
+    values = [float(v) for v in target]
+    if len(values) < 2 or len(values) % 2:
+        raise ValueError(f"target must be (abs, arg) or (abs1, arg1, abs2, arg2, ...), got {target}")
+    t = {"abs": values[0], "arg": values[1]}
+    if len(values) > 2:
+        t["more"] = values[2:]
+    return {"schema": _SCHEMA, "system": str(system), "target": t, "method": method,
             "seed": int(seed),
             "evaluation": {"n_runs": int(profile.n_eval_runs), "seed": eval_seed(seed)},
             "options": opts}
@@ -70,10 +84,11 @@ class RunSpec:
     profile: str
     config: dict
     run_id: str
+    more: tuple = ()
 
     @property
     def poles(self):
-        return target_poles(self.abs_lambda, self.arg_lambda)
+        return target_poles(self.abs_lambda, self.arg_lambda, *self.more)
 
     @property
     def eval_seed(self):
@@ -117,11 +132,11 @@ def plan_runs(profile, systems=None, methods=None, targets=None, seeds=None):
     ----------
     profile : str or Profile
     systems : sequence of str, optional
-        Default: the four paper systems.
+        Default: the profile's systems, else the four paper systems.
     methods : sequence of str, optional
-        Default: all four methods.
-    targets : sequence of (abs, arg), optional
-        Default: :data:`TARGETS`.
+        Default: every registered method.
+    targets : sequence of (abs, arg) or (abs1, arg1, abs2, arg2, ...), optional
+        Default: the profile's targets, else :data:`TARGETS`.
     seeds : sequence of int, optional
         Default: ``range(profile.n_seeds)``.
     """
@@ -129,9 +144,10 @@ def plan_runs(profile, systems=None, methods=None, targets=None, seeds=None):
     from ..registry import available_methods
     METHODS = available_methods()
     profile = get_profile(profile)
-    systems = _check_names(systems or list(_systems.SYSTEMS), _systems.SYSTEMS, "systems")
+    systems = _check_names(systems or list(profile.systems or PAPER_SYSTEMS), _systems.SYSTEMS,
+                           "systems")
     methods = _check_names(methods or list(METHODS), METHODS, "methods")
-    targets = [tuple(float(v) for v in t) for t in (targets or TARGETS)]
+    targets = [tuple(float(v) for v in t) for t in (targets or profile.targets or TARGETS)]
     seeds = [int(s) for s in (range(profile.n_seeds) if seeds is None else seeds)]
     runs = []
     for system in systems:
@@ -140,7 +156,7 @@ def plan_runs(profile, systems=None, methods=None, targets=None, seeds=None):
                 for seed in seeds:
                     cfg = run_config(system, target, method, seed, profile)
                     runs.append(RunSpec(system, target[0], target[1], method, seed,
-                                        profile.name, cfg, run_id(cfg)))
+                                        profile.name, cfg, run_id(cfg), target[2:]))
     return runs
 
 

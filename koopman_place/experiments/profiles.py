@@ -5,11 +5,17 @@ import dataclasses
 
 
 
-__all__ = ['EVAL_SEED_OFFSET', 'METHOD_GROUPS', 'PROFILES', 'Profile', 'TARGETS', 'get_profile']
+__all__ = ['EVAL_SEED_OFFSET', 'METHOD_GROUPS', 'MULTI_INPUT_TARGETS', 'PAPER_SYSTEMS', 'PROFILES', 'Profile', 'TARGETS', 'get_profile']
 
 
 #: The paper's six targets as ``(|lambda|, arg lambda)``; the poles are ``{lambda, conj(lambda)}``.
 TARGETS = ((1.0, 0.0), (1.0, 0.1), (1.0, 0.2), (1.0, 0.3), (0.96, 0.2), (0.92, 0.2))
+
+#: The 4-pole targets of the multi-input sweep, as ``(abs1, arg1, abs2, arg2)``.
+MULTI_INPUT_TARGETS = ((0.96, 0.2, 0.92, 0.1), (1.0, 0.2, 0.96, 0.1), (0.92, 0.3, 0.9, 0.2))
+
+#: The systems of the paper's Table 1 (the default of a sweep).
+PAPER_SYSTEMS = ("vanderpol", "fitzhugh_nagumo", "duffing", "rossler")
 
 #: Methods run together in one unit, in this order (koopman reuses the SN fits of sn).
 METHOD_GROUPS = (("sl", "linearize"), ("sn", "koopman", "pathwise"), ("rl",), ("rl-pathwise",))
@@ -48,6 +54,10 @@ class Profile:
     seeds_per_unit : int
         Seeds trained together in one task unit (see the module docstring).
     description : str
+    systems : tuple of str, optional
+        Systems of the sweep (default: :data:`PAPER_SYSTEMS`).
+    targets : tuple of tuple, optional
+        Targets ``(abs, arg)`` or ``(abs1, arg1, abs2, arg2, ...)`` (default: :data:`TARGETS`).
     """
 
     name: str
@@ -56,6 +66,8 @@ class Profile:
     options: dict = dataclasses.field(default_factory=dict)
     seeds_per_unit: int = 5
     description: str = ""
+    systems: tuple = None
+    targets: tuple = None
 
     def __post_init__(self):
         from .._validation import as_positive_int
@@ -89,6 +101,16 @@ PROFILES = {
                      seeds_per_unit=5,
                      description="<= 10 min on 2 cores: 5 seeds, <= 600 epochs (patience 300), "
                                  "40 identification sequences, 60 SN epochs."),
+    "paper-one-to-one": Profile(
+        "paper-one-to-one", n_seeds=10, n_eval_runs=50, options={"matching": "one-to-one"},
+        seeds_per_unit=5,
+        description="The paper's protocol with the one-to-one eigenvalue error in the reward, the "
+                    "validation and the evaluation (matching='one-to-one')."),
+    "multi": Profile(
+        "multi", n_seeds=10, n_eval_runs=50, options={}, seeds_per_unit=5,
+        systems=("coupled_oscillators",), targets=MULTI_INPUT_TARGETS,
+        description="Two-input plant (coupled Van der Pol oscillators, one actuator each), "
+                    "three 4-pole targets, 10 seeds, the paper's protocol otherwise."),
     "smoke": Profile("smoke", n_seeds=2, n_eval_runs=5,
                      options={"max_epochs": 5, "patience": 5, "eval_every": 5, "T": 50,
                               "n_validation": 5, "n_sequences": 5, "pretrain_epochs": 2,

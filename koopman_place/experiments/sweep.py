@@ -128,8 +128,8 @@ def run_sweep(out, profile="paper", *, systems=None, methods=None, targets=None,
         workers = max(1, min(os.cpu_count() or 1, len(units)))
     selection = {"systems": sorted({r.system for r in runs}, key=[r.system for r in runs].index),
                  "methods": sorted({r.method for r in runs}, key=[r.method for r in runs].index),
-                 "targets": sorted({(r.abs_lambda, r.arg_lambda) for r in runs},
-                                   key=[(r.abs_lambda, r.arg_lambda) for r in runs].index),
+                 "targets": sorted({(r.abs_lambda, r.arg_lambda) + r.more for r in runs},
+                                   key=[(r.abs_lambda, r.arg_lambda) + r.more for r in runs].index),
                  "seeds": sorted({r.seed for r in runs})}
     env = environment_info()
     session = {"session_id": f"{_now()}-{os.getpid()}", "command": command, "started": _now(),

@@ -34,9 +34,12 @@ __all__ = ["METHOD_ORDER", "METHOD_LABELS", "SYSTEM_LABELS", "Cell", "Row", "loa
            "table_rows", "format_markdown", "format_latex", "format_csv", "format_table",
            "comparison_summary", "summary_lines", "results_markdown", "read_records"]
 
-#: Column order of the paper's Table 1, and the labels of the columns.
-METHOD_ORDER = ("koopman", "sl", "sn", "rl")
-METHOD_LABELS = {"koopman": "Ours", "sl": "SL", "sn": "SN", "rl": "RL"}
+#: Column order of Table 1: the paper's four methods, then the textbook linearisation design.
+METHOD_ORDER = ("koopman", "sl", "sn", "rl", "linearize")
+#: Columns of the model-based table: the pathwise learners beside the textbook design and ours.
+MODEL_BASED_ORDER = ("pathwise", "rl-pathwise", "linearize", "koopman")
+METHOD_LABELS = {"koopman": "Ours", "sl": "SL", "sn": "SN", "rl": "RL", "linearize": "LIN",
+                 "pathwise": "Ours-PW", "rl-pathwise": "RL-PW"}
 SYSTEM_LABELS = {"vanderpol": "Van der Pol", "fitzhugh_nagumo": "FitzHugh-Nagumo",
                  "duffing": "Duffing", "rossler": "Rossler"}
 _PAPER_METHOD = {"koopman": "ours", "sl": "sl", "sn": "sn", "rl": "rl"}
@@ -45,8 +48,12 @@ _BEGIN_DISCUSSION = "<!-- BEGIN DISCUSSION: human-written, read from {path}; edi
 _END_DISCUSSION = "<!-- END DISCUSSION -->"
 
 
-def _tkey(abs_lambda, arg_lambda):
-    return (round(float(abs_lambda), 4), round(float(arg_lambda), 4))
+def _tkey(abs_lambda, arg_lambda, *more):
+    return tuple(round(float(v), 4) for v in (abs_lambda, arg_lambda) + tuple(more))
+
+
+def _record_tkey(t):
+    return _tkey(t["abs"], t["arg"], *(t.get("more") or ()))
 
 
 @dataclasses.dataclass
@@ -89,6 +96,13 @@ class Row:
     abs_lambda: float
     arg_lambda: float
     cells: dict
+    more: tuple = ()
+
+    @property
+    def target_label(self):
+        """``|lambda| / arg lambda`` of each pair of the target."""
+        v = (self.abs_lambda, self.arg_lambda) + tuple(self.more)
+        return ", ".join(f"{a:.2f}/{g:.1f}" for a, g in zip(v[::2], v[1::2]))
 
     @property
     def best(self):
@@ -111,14 +125,14 @@ def load_paper_table():
     return table
 
 
-def _collect(records, profile=None):
-    """``(system, abs, arg) -> method -> seed -> mae`` from the finished records."""
+def _collect(records, profile=None, metric="mae"):
+    """``(system, abs, arg, ...) -> method -> seed -> value of metric`` from the finished records."""
     data, origin = {}, {}
     for rec in records:
         if rec.get("status") != "ok" or (profile is not None and rec.get("profile") != profile):
             continue
         t = rec["target"]
-        key = (rec["system"],) + _tkey(t["abs"], t["arg"])
+        key = (rec["system"],) + _record_tkey(t)
         seeds = data.setdefault(key, {}).setdefault(rec["method"], {})
         seed = int(rec["seed"])
         if seed in seeds:
@@ -127,7 +141,7 @@ def _collect(records, profile=None):
                 f"two finished results for {rec['system']} {rec['method']} target {t} seed "
                 f"{seed} with different configurations ({other} and {rec['id']}): the folder "
                 f"mixes sweeps; select one with profile=... (--profile) or use separate folders")
-        mae = rec.get("mae")
+        mae = rec.get(metric)
         seeds[seed] = np.nan if mae is None else float(mae)
         origin[key + (rec["method"], seed)] = rec["id"]
     return data
@@ -142,7 +156,8 @@ def _ttest_rel(a, b):
         return float(stats.ttest_rel(a, b).pvalue)
 
 
-def table_rows(records, *, alpha=0.05, paper=True, profile=None, methods=METHOD_ORDER):
+def table_rows(records, *, alpha=0.05, paper=True, profile=None, methods=METHOD_ORDER,
+               metric="mae"):
     """Table 1 rows from run records (see :func:`koopman_place.experiments.read_records`).
 
     Parameters
@@ -155,14 +170,17 @@ def table_rows(records, *, alpha=0.05, paper=True, profile=None, methods=METHOD_
     profile : str, optional
         Use only the records of this profile.
     methods : sequence of str
-        Columns, in order.
+        Columns, in order; bold is decided among them.
+    metric : str
+        Record field: ``"mae"`` (the error the run was trained and evaluated
+        with), ``"mae_nearest"`` or ``"mae_one_to_one"``.
 
     Returns
     -------
     list of Row
         Ordered by system (paper order) and target (paper order, others after).
     """
-    data = _collect(records, profile)
+    data = _collect(records, profile, metric)
     ref = load_paper_table() if paper else {}
     target_order = {_tkey(*t): i for i, t in enumerate(TARGETS)}
     keys = sorted(data, key=lambda k: (_SYSTEM_ORDER.index(k[0]) if k[0] in _SYSTEM_ORDER
@@ -181,7 +199,7 @@ def table_rows(records, *, alpha=0.05, paper=True, profile=None, methods=METHOD_
             if (key + (m,)) in ref:
                 c.paper_mae, c.paper_se, c.paper_bold = ref[key + (m,)]
             cells[m] = c
-        row = Row(key[0], key[1], key[2], cells)
+        row = Row(key[0], key[1], key[2], cells, tuple(key[3:]))
         best = row.best
         for m, c in cells.items():
             if c.n == 0 or best is None:
@@ -255,12 +273,14 @@ def format_markdown(rows, paper=True, heading_level=3, legend=True):
     for i, (system, srows) in enumerate(_by_system(rows).items()):
         head = "#" * heading_level
         parts.append(f"{head} ({letters[i % 26]}) {SYSTEM_LABELS.get(system, system)}\n")
-        lines = ["| \\|λ\\| | arg λ | " + " | ".join(METHOD_LABELS.get(m, m) for m in methods)
-                 + " |",
-                 "|---:|---:|" + "|".join(":--" for _ in methods) + "|"]
+        multi = any(r.more for r in srows)
+        head = "| targets (\\|λ\\|/arg λ) | " if multi else "| \\|λ\\| | arg λ | "
+        lines = [head + " | ".join(METHOD_LABELS.get(m, m) for m in methods) + " |",
+                 ("|:--|" if multi else "|---:|---:|") + "|".join(":--" for _ in methods) + "|"]
         for r in srows:
             cells = " | ".join(_md_cell(r.cells[m], paper, n_max) for m in methods)
-            lines.append(f"| {r.abs_lambda:.2f} | {r.arg_lambda:.1f} | {cells} |")
+            lead = f"| {r.target_label} |" if multi else f"| {r.abs_lambda:.2f} | {r.arg_lambda:.1f} |"
+            lines.append(f"{lead} {cells} |")
         parts.append("\n".join(lines) + "\n")
     return "\n".join(parts)
 
@@ -412,28 +432,8 @@ def _options_vs_defaults(options):
     return diff
 
 
-def results_markdown(out, *, discussion=None, command=None, profile=None, alpha=0.05):
-    """The full RESULTS.md document for a results folder, as a string.
-
-    Everything in it is generated from the stored results and the sweep
-    manifest, apart from the discussion section, which is read verbatim from
-    the file `discussion` (default ``OUT/discussion.md``, if it exists).
-
-    Parameters
-    ----------
-    out : str
-        Results folder of :func:`koopman_place.experiments.run_sweep`.
-    discussion : str, optional
-        Path of the human-written discussion (Markdown).
-    command : str, optional
-        The command that generates this document (printed in its header).
-    profile : str, optional
-        Use only the records of this profile.
-    """
-    records = read_records(out)
-    manifest = read_manifest(out)
-    rows = table_rows(records, alpha=alpha, profile=profile)
-    summary = comparison_summary(rows)
+def _run_lines(out, records, manifest, profile=None):
+    """The "Run" facts of one results folder: profile, seeds, options, wall time, machine, commit."""
     ok = [r for r in records if r.get("status") == "ok"
           and (profile is None or r.get("profile") == profile)]
     failed = [r for r in records if r.get("status") != "ok"
@@ -441,14 +441,8 @@ def results_markdown(out, *, discussion=None, command=None, profile=None, alpha=
     sessions = manifest.get("sessions", [])
     settings = manifest.get("profile_settings", {})
     L = []
-    L.append("# Results: reproduction of Table 1 (Iwata & Kawahara)\n")
-    L.append("> **Generated file: do not edit by hand.** Every number below comes from the result "
-             "files in the results folder; regenerate with\n"
-             f"> `{command or 'koopman-place table ' + out + ' --results-md RESULTS.md'}`.\n"
-             "> Only the discussion section is human-written, and it lives in its own file.\n")
-
-    L.append("## Run\n")
     prof = profile or manifest.get("profile") or sorted({r.get("profile") for r in ok} or {"?"})
+    L.append(f"- **Folder**: `{os.path.relpath(out) if not os.path.isabs(out) else out}`")
     L.append(f"- **Profile**: `{prof}` — {settings.get('description', '')}")
     if settings:
         seeds = manifest.get("selection", {}).get("seeds", [])
@@ -458,10 +452,11 @@ def results_markdown(out, *, discussion=None, command=None, profile=None, alpha=
                  f"target: paired comparisons).")
     diff = _options_vs_defaults(manifest.get("design_options"))
     if diff:
-        L.append("- **Options differing from the paper protocol** (DesignOptions defaults): "
-                 + ", ".join(f"`{k}={v!r}` (paper {d!r})" for k, (v, d) in sorted(diff.items())))
+        L.append("- **Options differing from the defaults** (DesignOptions): "
+                 + ", ".join(f"`{k}={v!r}` (default {d!r})" for k, (v, d) in sorted(diff.items())))
     elif manifest.get("design_options"):
-        L.append("- **Options**: the paper protocol (DesignOptions defaults).")
+        L.append("- **Options**: the defaults (DesignOptions; the paper's protocol, with the "
+                 "README's decisions).")
     if sessions:
         total = sum(s.get("wall_time") or 0.0 for s in sessions)
         L.append(f"- **Wall time**: {_fmt_seconds(total)} over {len(sessions)} session(s)")
@@ -475,8 +470,13 @@ def results_markdown(out, *, discussion=None, command=None, profile=None, alpha=
         m = sessions[-1].get("machine", {})
         L.append(f"- **Machine**: {m.get('cpu', '?')}, {m.get('cpu_count', '?')} cores, "
                  f"{m.get('platform', '?')}")
-    compute = sum(r.get("wall_time") or 0.0 for r in ok)
-    L.append(f"- **Compute**: {_fmt_seconds(compute)} summed over runs (design share + evaluation)")
+    compute = {}
+    for r in ok:
+        compute[r["method"]] = compute.get(r["method"], 0.0) + (r.get("wall_time") or 0.0)
+    if compute:
+        L.append(f"- **Compute**: {_fmt_seconds(sum(compute.values()))} summed over runs "
+                 f"(design share + evaluation); per method: "
+                 + ", ".join(f"{METHOD_LABELS.get(k, k)} {v:.0f} s" for k, v in compute.items()))
     versions = {}
     for r in ok:
         for k, v in (r.get("versions") or {}).items():
@@ -491,26 +491,163 @@ def results_markdown(out, *, discussion=None, command=None, profile=None, alpha=
     n_planned = sessions[-1].get("n_planned") if sessions else None
     missing = "" if n_planned is None else f", {max(0, n_planned - len(ok) - len(failed))} missing"
     L.append(f"- **Runs**: {len(ok)} finished, {len(failed)} failed{missing}\n")
+    return L, failed
+
+
+def _comparison_lines(rows, records, profile, model_based=True):
+    from . import analysis
+    L = []
+    b, n = analysis.bold_count(rows, "koopman")
+    if n:
+        L.append(f"- **Ours is bold in {b} of {n} rows** against "
+                 + ", ".join(METHOD_LABELS[m] for m in rows[0].cells if m != "koopman")
+                 + " (paired t-test at 5%).")
+    L += analysis.versus_lines(analysis.versus(rows, "koopman", "linearize"))
+    if model_based:
+        mb = table_rows(records, profile=profile, paper=False, methods=MODEL_BASED_ORDER)
+        if mb and mb[0].cells["pathwise"].n:
+            L += analysis.versus_lines(analysis.versus(mb, "pathwise", "linearize"))
+            L += analysis.versus_lines(analysis.versus(mb, "pathwise", "koopman"))
+            b, n = analysis.bold_count(mb, "pathwise")
+            L.append(f"- Ours-PW is bold in {b} of {n} rows of the model-based table.")
+    L += analysis.seed_robustness_lines(analysis.seed_robustness(records, "koopman", profile))
+    return L
+
+
+def _failed_lines(failed):
+    if not failed:
+        return []
+    L = ["## Failed runs\n", "| system | method | \\|λ\\| | arg λ | seed | stage | error |",
+         "|---|---|---:|---:|---:|---|---|"]
+    for r in failed[:50]:
+        t = r["target"]
+        err = str(r.get("error", "")).replace("|", "\\|")[:200]
+        L.append(f"| {r['system']} | {r['method']} | {t['abs']:.2f} | {t['arg']:.1f} | "
+                 f"{r['seed']} | {r.get('stage')} | {err} |")
+    if len(failed) > 50:
+        L.append(f"\n… and {len(failed) - 50} more (see the result files).")
+    L.append("")
+    return L
+
+
+def results_markdown(out, *, discussion=None, command=None, profile=None, alpha=0.05,
+                     one_to_one=None, multi=None):
+    """The full RESULTS.md document for a results folder, as a string.
+
+    Everything in it is generated from the stored results and the sweep
+    manifests, apart from the discussion section, which is read verbatim from
+    the file `discussion` (default ``OUT/discussion.md``, if it exists).
+
+    Parameters
+    ----------
+    out : str
+        Results folder of :func:`koopman_place.experiments.run_sweep` (the
+        paper's protocol).
+    discussion : str, optional
+        Path of the human-written discussion (Markdown).
+    command : str, optional
+        The command that generates this document (printed in its header).
+    profile : str, optional
+        Use only the records of this profile.
+    one_to_one : str, optional
+        Results folder of the sweep trained and evaluated with the one-to-one
+        metric (profile ``paper-one-to-one``): Table 2.
+    multi : str, optional
+        Results folder of the multi-input sweep (profile ``multi``).
+    """
+    from . import analysis
+    records = read_records(out)
+    manifest = read_manifest(out)
+    rows = table_rows(records, alpha=alpha, profile=profile)
+    summary = comparison_summary(rows)
+    L = []
+    L.append("# Results: Table 1 of Iwata & Kawahara, with the textbook design and model-based "
+             "learners beside it\n")
+    L.append("> **Generated file: do not edit by hand.** Every number below comes from the result "
+             "files in the results folders; regenerate with\n"
+             f"> `{command or 'koopman-place table ' + out + ' --results-md RESULTS.md'}`.\n"
+             "> Only the discussion section is human-written, and it lives in its own file.\n")
+    L.append("Methods: **Ours** (the proposed method: SN and data-driven linear starts selected "
+             "by validation, then REINFORCE through the Ackermann layer), **SL**, **SN**, "
+             "**RL** (the paper's baselines), **LIN** (the textbook design: linearise at the "
+             "operating point, discretise, place; it reads the equations), **Ours-PW** and "
+             "**RL-PW** (the same policies trained by exact gradients through the plant model; "
+             "they read the equations too).\n")
+
+    L.append("## Run\n")
+    run, failed = _run_lines(out, records, manifest, profile)
+    L += run
 
     L.append("## Summary (generated)\n")
     L.extend(summary_lines(summary))
+    L += _comparison_lines(rows, records, profile)
     L.append("")
 
-    L.append("## Table 1\n")
+    L.append("## Table 1 (the paper's metric)\n")
     L.append(format_markdown(rows, paper=True, heading_level=3))
 
-    if failed:
-        L.append("## Failed runs\n")
-        L.append("| system | method | \\|λ\\| | arg λ | seed | stage | error |")
-        L.append("|---|---|---:|---:|---:|---|---|")
-        for r in failed[:50]:
-            t = r["target"]
-            err = str(r.get("error", "")).replace("|", "\\|")[:200]
-            L.append(f"| {r['system']} | {r['method']} | {t['abs']:.2f} | {t['arg']:.1f} | "
-                     f"{r['seed']} | {r.get('stage')} | {err} |")
-        if len(failed) > 50:
-            L.append(f"\n… and {len(failed) - 50} more (see the result files).")
+    mb = table_rows(records, alpha=alpha, profile=profile, paper=False, methods=MODEL_BASED_ORDER)
+    if mb and any(r.cells["pathwise"].n or r.cells["rl-pathwise"].n for r in mb):
+        L.append("## Table 1, model-based learners (the paper's metric)\n")
+        L.append("The pathwise learners beside the textbook design and ours (REINFORCE); bold "
+                 "among these four columns.\n")
+        L.append(format_markdown(mb, paper=False, heading_level=3, legend=True))
+
+    alt = table_rows(records, alpha=alpha, profile=profile, paper=False, metric="mae_one_to_one",
+                     methods=METHOD_ORDER + ("pathwise", "rl-pathwise"))
+    if alt and any(np.isfinite(c.mean) for r in alt for c in r.cells.values() if c.n):
+        L.append("## Table 1 evaluated with the one-to-one metric (trained with the paper's)\n")
+        L.append("The same controllers as Table 1, scored by the optimal one-to-one assignment "
+                 "of targets to DMD eigenvalues instead of the nearest estimate; bold among "
+                 "all columns.\n")
+        L.append(format_markdown(alt, paper=False, heading_level=3, legend=False))
+
+    deg = analysis.degenerate_summary(records, METHOD_ORDER + ("pathwise", "rl-pathwise"), profile)
+    if deg:
+        L.append("## Degenerate evaluation runs\n")
+        L.append("Share of evaluation runs that are *constant* (every channel's std over the last "
+                 "half below 3 noise std) / *saturated* (a state or control at its bound on more "
+                 "than half of the last half), over all targets and seeds "
+                 "(:func:`koopman_place.diagnostics.degenerate_runs`). A constant run's DMD "
+                 "eigenvalues are {1, 0}, which the paper's nearest-match error scores 0 against "
+                 "{1, 1}; for decaying targets, runs settle, so the last half is noise by "
+                 "design.\n".replace(":func:`koopman_place.diagnostics.degenerate_runs`",
+                                      "`koopman_place.diagnostics.degenerate_runs`"))
+        L += analysis.degenerate_lines(deg, METHOD_ORDER + ("pathwise", "rl-pathwise"))
         L.append("")
+
+    if one_to_one is not None:
+        recs2 = read_records(one_to_one)
+        rows2 = table_rows(recs2, alpha=alpha, paper=False)
+        L.append("## Table 2: trained and evaluated with the one-to-one metric\n")
+        run2, failed2 = _run_lines(one_to_one, recs2, read_manifest(one_to_one))
+        failed += failed2
+        L += run2
+        L += _comparison_lines(rows2, recs2, None)
+        L.append("")
+        L.append(format_markdown(rows2, paper=False, heading_level=3))
+        mb2 = table_rows(recs2, alpha=alpha, paper=False, methods=MODEL_BASED_ORDER)
+        if mb2 and any(r.cells["pathwise"].n for r in mb2):
+            L.append("### Table 2, model-based learners\n")
+            L.append(format_markdown(mb2, paper=False, heading_level=4, legend=False))
+
+    if multi is not None:
+        recs3 = read_records(multi)
+        rows3 = table_rows(recs3, alpha=alpha, paper=False, methods=METHOD_ORDER)
+        L.append("## Multi-input: two coupled oscillators, one actuator each\n")
+        run3, failed3 = _run_lines(multi, recs3, read_manifest(multi))
+        failed += failed3
+        L += run3
+        for other in ("sl", "sn", "linearize"):
+            L += analysis.versus_lines(analysis.versus(rows3, "koopman", other))
+        L.append("")
+        L.append(format_markdown(rows3, paper=False, heading_level=3))
+        mb3 = table_rows(recs3, alpha=alpha, paper=False, methods=MODEL_BASED_ORDER)
+        if mb3 and any(r.cells["pathwise"].n for r in mb3):
+            L.append("### Multi-input, model-based learners\n")
+            L.append(format_markdown(mb3, paper=False, heading_level=4, legend=False))
+
+    L += _failed_lines(failed)
 
     path = discussion if discussion is not None else os.path.join(out, "discussion.md")
     L.append("## Discussion\n")
@@ -523,7 +660,8 @@ def results_markdown(out, *, discussion=None, command=None, profile=None, alpha=
                  f"generator copies that file here verbatim._\n")
     L.append(_END_DISCUSSION)
     stamp = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    L.append(f"\n<sub>Generated {stamp} by koopman_place.experiments.tables.results_markdown.</sub>\n")
+    L.append(f"\n<sub>Generated {stamp} by koopman_place.experiments.tables.results_markdown."
+             f"</sub>\n")
     return "\n".join(L)
 
 
@@ -542,8 +680,8 @@ def summary_lines(summary):
     n, n_p = summary["n_rows"], summary["n_rows_with_paper"]
     if not n:
         return ["_No finished runs of Ours._"]
-    L.append(f"- **Ours is bold in {b.get('koopman', 0)} of {n} rows** (paper: "
-             f"{pb.get('koopman', 0)} of {n_p} for the same rows).")
+    L.append(f"- Ours is bold in {b.get('koopman', 0)} of {n} rows (the paper: "
+             f"{pb.get('koopman', 0)} of {n_p} for the same rows, among its four methods).")
     L.append("- Bold counts per method, ours (paper): "
              + ", ".join(f"{METHOD_LABELS.get(m, m)} {b[m]} ({pb.get(m, 0)})" for m in b) + ".")
     cw = summary["cells_worse"]

@@ -76,7 +76,7 @@ def _base_record(run, unit_name, session=None):
     env = environment_info()
     return {"id": run.run_id, "session": session, "config": run.config, "profile": run.profile,
             "system": run.system, "method": run.method, "seed": run.seed,
-            "target": {"abs": run.abs_lambda, "arg": run.arg_lambda,
+            "target": {"abs": run.abs_lambda, "arg": run.arg_lambda, "more": list(run.more),
                        "poles": [[p.real, p.imag] for p in run.poles]},
             "unit": unit_name, "host": socket.gethostname(), "pid": os.getpid(),
             "finished_at": _now(), "versions": env["versions"], "git_commit": env["git"]["commit"],
@@ -207,9 +207,9 @@ def run_unit(unit, out=None, *, save_seed=0, on_record=None, return_controllers=
                 continue
             t0 = time.perf_counter()
             try:
+                uses_sn = method in ("sn", "koopman", "pathwise")
                 ctrls = design_many(plant, [(r.poles, r.seed) for r in runs], method,
-                                    sn_fits=sn_fits if method in ("sn", "koopman") else None,
-                                    **unit.options)
+                                    sn_fits=sn_fits if uses_sn else None, **unit.options)
             except Exception:
                 tb = traceback.format_exc()
                 for r in runs:
@@ -225,8 +225,8 @@ def run_unit(unit, out=None, *, save_seed=0, on_record=None, return_controllers=
             for r, ctrl in zip(runs, ctrls):
                 t1 = time.perf_counter()
                 try:
-                    err = np.asarray(ctrl.evaluate(n_runs=r.n_eval_runs, seed=r.eval_seed,
-                                                   per_run=True), dtype=float)
+                    report = ctrl.evaluation_report(n_runs=r.n_eval_runs, seed=r.eval_seed)
+                    err = report["errors"][ctrl.options.matching]
                     if err.size == 0 or not np.isfinite(err).all():
                         raise FloatingPointError(
                             f"the evaluation gave {err.size} errors, "
@@ -242,8 +242,15 @@ def run_unit(unit, out=None, *, save_seed=0, on_record=None, return_controllers=
                 # The batch's wall time shared equally: info["wall_time"] is not
                 # computed the same way by every method.
                 design_share = design_wall / len(runs)
+                near, one = report["errors"]["nearest"], report["errors"]["one-to-one"]
                 rec.update(status="ok", mae_runs=err, mae=float(np.mean(err)),
-                           mae_std=float(np.std(err)),
+                           mae_std=float(np.std(err)), matching=ctrl.options.matching,
+                           mae_nearest=float(np.mean(near)), mae_one_to_one=float(np.mean(one)),
+                           mae_runs_nearest=near, mae_runs_one_to_one=one,
+                           n_constant=int(report["constant"].sum()),
+                           n_saturated=int(report["saturated"].sum()),
+                           n_degenerate=int((report["constant"] | report["saturated"]).sum()),
+                           flag=ctrl.info.get("flag"), init=ctrl.info.get("init"),
                            wall_time=design_share + eval_wall,
                            design_wall_time=design_share, eval_wall_time=eval_wall,
                            batch_size=len(runs), batch_wall_time=design_wall,
