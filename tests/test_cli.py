@@ -9,6 +9,7 @@ import sys
 import pytest
 
 from koopman_place import cli
+from koopman_place.experiments import tables as tables_mod
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -48,7 +49,7 @@ def test_table_formats(results, capsys, tmp_path):
     assert "(a) Duffing" in md and "| 0.92 | 0.2 |" in md and "## Summary" in md
     assert cli.main(["table", results, "--format", "csv"]) == 0
     rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
-    assert {r["method"] for r in rows} == {"koopman", "sl", "sn", "rl"}
+    assert {r["method"] for r in rows} == set(tables_mod.METHOD_ORDER)   # LIN column too
     out = tmp_path / "t.tex"
     md_path = tmp_path / "RESULTS.md"
     assert cli.main(["table", results, "--format", "latex", "--out", str(out),
