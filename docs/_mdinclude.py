@@ -1,6 +1,6 @@
 """Turn sections of the project's Markdown files into reStructuredText includes at build time.
 
-The README and ``docs/deploy.md`` stay the one source of the decisions table,
+The README stays the one source of the decisions table,
 the MATLAB table, the Table 1 commands and the deployment guide; ``conf.py``
 calls :func:`write_includes` so the user guide includes what they say today.
 Only the Markdown those files use is handled: ``#`` headings, paragraphs,

@@ -25,12 +25,12 @@ from _mdinclude import write_includes
 
 import koopman_place
 
-# The README and docs/deploy.md are the one source of these texts.
+# The README is the one source of these texts.
 write_includes(ROOT, DOCS / "_generated", {
     "decisions": ("README.md", "Decisions"),
     "matlab": ("README.md", "From MATLAB"),
     "reproducing": ("README.md", "Reproducing Table 1"),
-    "deploy": ("docs/deploy.md", None),
+    "deploy": ("README.md", "Deploy"),
 })
 
 project = "koopman_place"
@@ -49,7 +49,7 @@ extensions = [
 ]
 
 templates_path = ["_templates"]
-exclude_patterns = ["_build", "_generated", "deploy.md", "img", "**/README.md"]
+exclude_patterns = ["_build", "_generated", "img", "**/README.md"]
 source_suffix = {".rst": "restructuredtext"}
 nitpicky = False
 default_role = "obj"
