@@ -26,7 +26,7 @@ import torch
 
 from . import _compiled
 from .nn import mlp_casadi
-from .simulator import fast_simulator
+from .simulator import DRIVER_MEMORY, fast_simulator
 
 __all__ = [
     "AdjointSimulator",
@@ -40,26 +40,7 @@ _DRIVER = r"""
 #include <stdlib.h>
 #include <string.h>
 
-typedef int (*kp_work_fun)(casadi_int*, casadi_int*, casadi_int*, casadi_int*);
-typedef struct { const casadi_real** arg; casadi_real** res; casadi_int* iw; casadi_real* w; } kp_mem;
-
-static int kp_alloc(kp_mem* m, kp_work_fun* works, int n_works) {
-  casadi_int a = 0, r = 0, i = 0, w = 0;
-  for (int k = 0; k < n_works; ++k) {
-    casadi_int sa, sr, si, sw;
-    works[k](&sa, &sr, &si, &sw);
-    if (sa > a) a = sa; if (sr > r) r = sr; if (si > i) i = si; if (sw > w) w = sw;
-  }
-  m->arg = (const casadi_real**) calloc(a + 1, sizeof(casadi_real*));
-  m->res = (casadi_real**) calloc(r + 1, sizeof(casadi_real*));
-  m->iw = (casadi_int*) calloc(i + 1, sizeof(casadi_int));
-  m->w = (casadi_real*) calloc(w + 1, sizeof(casadi_real));
-  return !(m->arg && m->res && m->iw && m->w);
-}
-
-static void kp_free(kp_mem* m) { free((void*) m->arg); free(m->res); free(m->iw); free(m->w); }
-
-static const casadi_real kp_zeros[KP_MAXDIM] = {0};
+""" + DRIVER_MEMORY + r"""
 
 /* Adjoint of kp_closed_loop (eu = 0). X (N, T, n) saved states; ey (N, T, D) or NULL;
    theta (P, n_theta); pidx (N,); gY (N, T, D); gU (N, T-1, J) or NULL.

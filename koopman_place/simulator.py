@@ -20,20 +20,8 @@ from .nn import mlp_casadi, n_layer_params
 
 __all__ = ["FastSimulator", "fast_simulator"]
 
-_DRIVER = r"""
-#include <math.h>
-#include <stdlib.h>
-#include <string.h>
-
-/* Status of a driver whose state went non-finite; bad[0], bad[1] = run, step. */
-#define KP_NONFINITE 77
-
-static int kp_finite(const casadi_real* x) {
-  for (int i = 0; i < KP_NX; ++i) if (!isfinite(x[i])) return 0;
-  return 1;
-}
-
-typedef int (*kp_fun)(const casadi_real**, casadi_real**, casadi_int*, casadi_real*, int);
+#: C helpers every compiled driver uses: work memory of the CasADi functions, and zeros.
+DRIVER_MEMORY = r"""
 typedef int (*kp_work_fun)(casadi_int*, casadi_int*, casadi_int*, casadi_int*);
 
 typedef struct { const casadi_real** arg; casadi_real** res; casadi_int* iw; casadi_real* w; } kp_mem;
@@ -55,6 +43,23 @@ static int kp_alloc(kp_mem* m, kp_work_fun* works, int n_works) {
 static void kp_free(kp_mem* m) { free((void*) m->arg); free(m->res); free(m->iw); free(m->w); }
 
 static const casadi_real kp_zeros[KP_MAXDIM] = {0};
+"""
+
+_DRIVER = r"""
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* Status of a driver whose state went non-finite; bad[0], bad[1] = run, step. */
+#define KP_NONFINITE 77
+
+static int kp_finite(const casadi_real* x) {
+  for (int i = 0; i < KP_NX; ++i) if (!isfinite(x[i])) return 0;
+  return 1;
+}
+
+typedef int (*kp_fun)(const casadi_real**, casadi_real**, casadi_int*, casadi_real*, int);
+""" + DRIVER_MEMORY + r"""
 
 /* x (N, n), u (N, J) -> xn (N, n): one sample time of N runs. */
 int kp_step(casadi_int N, const casadi_real* x, const casadi_real* u, casadi_real* xn,
