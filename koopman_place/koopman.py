@@ -263,6 +263,7 @@ def design_pathwise(plant, jobs, options, *, cache):
         candidates = [dict(c, **({"linearize": e} if e is not None else {}))
                       for c, e in zip(candidates, extra)]
         policy, report = select_initialisation(plant, jobs, candidates, options)
+    t_init = time.perf_counter() - t0
     results = train_pathwise(plant, policy, policy.poles, [s for _, s in jobs],
                              _pathwise_config(options), callback=options.callback)
     wall = time.perf_counter() - t0
@@ -270,7 +271,7 @@ def design_pathwise(plant, jobs, options, *, cache):
     for j, ((target, seed), res) in enumerate(zip(jobs, results)):
         info = _result_info(res, seed, wall, len(jobs))
         info.update(init=report[j]["chosen"], init_validation=report[j]["validation"],
-                    gradient="pathwise")
+                    gradient="pathwise", init_wall_time=t_init)
         out.append(PolePlacementController(
             plant, "pathwise", target, policy.select(j), model=model_from_policy(policy, j),
             history=res.history, info=info, options=options))
