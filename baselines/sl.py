@@ -1,4 +1,8 @@
-"""SL: least-squares linear model ``y[t+1] = A y[t] + B u[t]``, then Ackermann on it, fixed."""
+"""SL: least-squares linear model ``y[t+1] = A y[t] + B u[t]``, then pole placement on it, fixed.
+
+Ackermann's formula for one input, the Sylvester placement
+(:func:`koopman_place.place_np`, a well-conditioned closed loop) for several.
+"""
 
 import time
 
@@ -8,6 +12,7 @@ from koopman_place._validation import complete_pole_set
 from koopman_place.acker import acker_np
 from koopman_place.controller import PolePlacementController
 from koopman_place.identification import fit_linear_model, identification_data
+from koopman_place.place import place_np
 from koopman_place.policies import MLPPolicy
 from koopman_place.registry import MethodSpec, register_method
 
@@ -15,7 +20,7 @@ __all__ = ["design_sl", "METHOD"]
 
 
 def design_sl(plant, jobs, options, *, cache=None):
-    """SL controllers ``u = -F y`` for each ``(poles, seed)`` job.
+    """SL controllers ``u = -F y`` for each ``(poles, seed)`` job, ``F`` of shape ``(J, D)``.
 
     The model is fitted on the identification data of the job's seed
     (:func:`koopman_place.identification.identification_data`). On a
@@ -36,7 +41,10 @@ def design_sl(plant, jobs, options, *, cache=None):
     out = []
     for (target, seed), design in zip(jobs, designs):
         A, B = fits[seed]
-        F = acker_np(A, B, design, max_cond=options.max_cond)
+        if B.shape[1] == 1:
+            F = acker_np(A, B, design, max_cond=options.max_cond)
+        else:
+            F = place_np(A, B, design, max_cond=options.max_cond)
         policy = MLPPolicy([(torch.from_numpy(-F)[None], torch.zeros(1, F.shape[0], dtype=torch.float64))])
         out.append(PolePlacementController(
             plant, "sl", target, policy,
@@ -47,5 +55,6 @@ def design_sl(plant, jobs, options, *, cache=None):
 
 
 METHOD = register_method(MethodSpec(
-    "sl", design_sl, single_input=True,
-    summary="least-squares linear model y[t+1] = A y[t] + B u[t], then Ackermann, fixed"))
+    "sl", design_sl,
+    summary="least-squares linear model y[t+1] = A y[t] + B u[t], then pole placement "
+            "(Ackermann for one input), fixed"))

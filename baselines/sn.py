@@ -1,4 +1,4 @@
-"""SN: Koopman-autoencoder identification, then Ackermann on the latent model, fixed.
+"""SN: Koopman-autoencoder identification, then pole placement on the latent model, fixed.
 
 The autoencoder fit itself is in the core
 (:func:`koopman_place.identification.identify_sn`), because the proposed
@@ -15,7 +15,11 @@ __all__ = ["design_sn", "METHOD"]
 
 
 def design_sn(plant, jobs, options, *, cache):
-    """SN controllers ``u = -acker(A, B, poles) psi(y)`` for each ``(poles, seed)`` job.
+    """SN controllers ``u = -F(A, B) psi(y)`` for each ``(poles, seed)`` job.
+
+    ``F`` is Ackermann's gain for one input and, for ``J > 1`` inputs,
+    :func:`koopman_place.place` with the well-conditioned ``G`` of
+    :func:`koopman_place.robust_gain_parameters` (held fixed: SN does not train).
 
     Parameters
     ----------
@@ -43,5 +47,6 @@ def design_sn(plant, jobs, options, *, cache):
 
 
 METHOD = register_method(MethodSpec(
-    "sn", design_sn, single_input=True,
-    summary="Koopman-autoencoder identification, then Ackermann on the latent model, fixed"))
+    "sn", design_sn,
+    summary="Koopman-autoencoder identification, then pole placement on the latent model "
+            "(Ackermann for one input), fixed"))

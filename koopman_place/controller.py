@@ -13,6 +13,7 @@ from .acker import acker_np
 from .dmd import eigenvalue_error, hankel_dmd_eigvals
 from .engine import closed_loop_runs, evaluate_policies
 from .options import DesignOptions
+from .place import place
 from .policies import policy_from_state
 
 __all__ = ["PolePlacementController", "load_controller", "model_from_policy", "controller_state"]
@@ -332,10 +333,22 @@ class PolePlacementController:
 
 
 def model_from_policy(policy, j):
-    """The latent model ``{A, B, F, design_poles}`` of member `j` of a Koopman policy batch."""
+    """The latent model ``{A, B, F, design_poles}`` of member `j` of a Koopman policy batch.
+
+    ``F`` is the gain the policy itself computes: Ackermann's for one
+    input, :func:`koopman_place.place` with the member's learnt ``G`` for
+    several.
+    """
     A = policy.params["A"][j].detach().numpy().copy()
     B = policy.params["B"][j].detach().numpy().copy()
-    F = acker_np(A, B, policy.poles[j], max_cond=np.inf)
+    if B.shape[1] == 1:
+        F = acker_np(A, B, policy.poles[j], max_cond=np.inf)
+    else:
+        G = policy.params["G"][j].detach()
+        with torch.no_grad():
+            F, _ = place(torch.from_numpy(A), torch.from_numpy(B), policy.poles[j], G=G,
+                         max_cond=np.inf, safe=True)
+        F = F.numpy().copy()
     return {"A": A, "B": B, "F": F, "design_poles": policy.poles[j].copy()}
 
 

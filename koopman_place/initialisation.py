@@ -28,6 +28,7 @@ from ._validation import complete_pole_set
 from .acker import ControllabilityError, acker_np
 from .engine import _draw, _errors, run_rngs
 from .nn import mlp_init
+from .place import place_np
 from .policies import KoopmanPolicy
 from .simulator import fast_simulator
 
@@ -149,10 +150,12 @@ def fit_local_linear_model(Y, U, point, bandwidth=0.5):
 
 
 def _place(A, B, poles, max_cond):
+    # The gains KoopmanPolicy computes: Ackermann for one input, and for
+    # several the Sylvester placement at the G that robust_gain_parameters
+    # chooses, which is also the policy's default starting G.
     if B.shape[1] == 1:
         return acker_np(A, B, poles, max_cond=max_cond)
-    import control
-    return np.asarray(control.place(A, B, poles))
+    return place_np(A, B, poles, max_cond=max_cond)
 
 
 def affine_koopman_parameters(k, y_e, u_e, A_lat, B_lat, poles, hidden, seed, max_cond=1e8):

@@ -1,10 +1,12 @@
-"""The proposed method: ``u = -acker(A, B, poles) psi(y)``, SN-pretrained, then end-to-end REINFORCE.
+"""The proposed method: ``u = -F(A, B) psi(y)``, SN-pretrained, then end-to-end REINFORCE.
 
 Iwata & Kawahara's learner. The Koopman autoencoder (SN) fit gives the
 encoder ``psi`` and the latent model ``(A, B)``; the policy-gradient engine
 then trains ``psi``, ``A`` and ``B`` together through the Ackermann layer so
 that the eigenvalues Hankel DMD measures on the closed loop of the real
-plant approach the targets.
+plant approach the targets. With several inputs the layer is the Sylvester
+placement :func:`koopman_place.place`, and its free parameter ``G`` (started
+at a well-conditioned closed loop) is trained too.
 """
 
 import time
@@ -188,9 +190,9 @@ def design_koopman(plant, jobs, options, *, cache):
 
 
 METHOD = register_method(MethodSpec(
-    "koopman", design_koopman, trains=True, single_input=True,
-    summary="the paper's method: u = -acker(A, B, poles) psi(y), SN-pretrained, then "
-            "end-to-end REINFORCE through the Ackermann layer"))
+    "koopman", design_koopman, trains=True,
+    summary="the paper's method: u = -F(A, B) psi(y) (Ackermann, or place with a learnt G "
+            "for several inputs), SN-pretrained, then end-to-end REINFORCE through it"))
 
 
 # ----------------------------------------------------------- pathwise
@@ -278,6 +280,6 @@ def design_pathwise(plant, jobs, options, *, cache):
 
 
 PATHWISE = register_method(MethodSpec(
-    "pathwise", design_pathwise, trains=True, single_input=True, needs_model=True,
+    "pathwise", design_pathwise, trains=True, needs_model=True,
     summary="the proposed policy trained by exact gradients through the plant model "
             "(CasADi adjoint of the compiled RK4 rollout); needs the equations"))

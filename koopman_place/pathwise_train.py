@@ -263,7 +263,8 @@ def koopman_policy_from_sl(plant, poles, seed=0, n_sequences=100, T=200, hidden=
 
     ``psi(y) = W2 relu(W1 y)`` with ``W1 = [I; -I; 0]`` and ``W2 = [I, -I, 0]``,
     so ``K = D``; ``(A, B)`` is :func:`koopman_place.fit_linear_model` on
-    ``plant.random_control_data(n_sequences, T, seed)``. Single-input plants only.
+    ``plant.random_control_data(n_sequences, T, seed)``. With several
+    inputs the gain's ``G`` starts at :func:`koopman_place.robust_gain_parameters`.
 
     Parameters
     ----------
@@ -283,11 +284,9 @@ def koopman_policy_from_sl(plant, poles, seed=0, n_sequences=100, T=200, hidden=
     from .identification import fit_linear_model
     from .policies import KoopmanPolicy
 
-    D, J = plant.n_outputs, plant.n_inputs
+    D = plant.n_outputs
     if hidden < 2 * D:
         raise ValueError(f"hidden must be at least 2 D = {2 * D}, got {hidden}")
-    if J != 1:
-        raise ValueError(f"the Koopman policy needs a single input, plant has {J}")
     Y, U = plant.random_control_data(n_sequences, T, seed)
     A, B = fit_linear_model(Y, U)
     eye = np.eye(D)

@@ -20,6 +20,7 @@ from .acker import (
     acker,
 )
 from .nn import batch_of_two, flatten_layers, mlp_forward
+from .place import place, robust_gain_parameters
 
 __all__ = ["PolicyBatch", "KoopmanPolicy", "MLPPolicy"]
 
@@ -121,7 +122,13 @@ class PolicyBatch:
 
 
 class KoopmanPolicy(PolicyBatch):
-    """Koopman pole-placement policy ``u = -acker(A, B, poles) psi(y)``, batched.
+    """Koopman pole-placement policy ``u = -F(A, B) psi(y)``, batched, for any number of inputs.
+
+    With one input (``J = 1``) the gain is Ackermann's, ``F = acker(A, B,
+    poles)``. With ``J > 1`` inputs it is the Sylvester placement
+    ``F = place(A, B, poles, G=G)`` (:func:`koopman_place.place`), whose
+    free parameter ``G`` is learnt with ``psi``, ``A`` and ``B``; both
+    place the target poles exactly on the latent model.
 
     Parameters
     ----------
@@ -129,30 +136,62 @@ class KoopmanPolicy(PolicyBatch):
         The encoder ``psi``: ``(P, 8, D)``, ``(P, 8)``, ``(P, K, 8)``, ``(P, K)``
         for the paper's D -> 8 -> K network (any depth works).
     A : torch.Tensor, shape (P, K, K)
-    B : torch.Tensor, shape (P, K, 1)
+    B : torch.Tensor, shape (P, K, J)
     poles : array_like, shape (K,) or (P, K)
         Target closed-loop eigenvalues of every policy (conjugate-closed).
     max_cond : float, default 1e8
-        Controllability-matrix condition above which a step is flagged
-        (``ok`` False in :meth:`layers`) so that the trainer skips it.
+        Condition number above which a step is flagged (``ok`` False in
+        :meth:`layers`) so that the trainer skips it: of the controllability
+        matrix for ``J = 1``, of the closed-loop eigenvector matrix for
+        ``J > 1`` (see :func:`koopman_place.place`).
+    G : torch.Tensor, shape (P, J, K), optional
+        Initial gain parameters for ``J > 1`` (ignored, and not stored, for
+        ``J = 1``). Default: :func:`koopman_place.robust_gain_parameters`,
+        a well-conditioned closed loop; use
+        :func:`koopman_place.gain_parameters` to start at a given gain.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from koopman_place.nn import mlp_init
+    >>> psi = mlp_init((4, 8, 4), seeds=[0])
+    >>> A = 0.9 * torch.eye(4, dtype=torch.float64)[None]
+    >>> B = torch.tensor([[[1.0, 0.0], [0.0, 0.0], [0.0, 1.0], [0.5, 0.5]]], dtype=torch.float64)
+    >>> A[0, 1, 0] = A[0, 3, 2] = 0.1
+    >>> policy = KoopmanPolicy(psi, A, B, [0.5, 0.6, 0.7, 0.8])
+    >>> policy.params["G"].shape
+    torch.Size([1, 2, 4])
+    >>> F, cond = policy.gain()
+    >>> torch.linalg.eigvals(A[0] - B[0] @ F[0]).real.sort().values
+    tensor([0.5000, 0.6000, 0.7000, 0.8000], dtype=torch.float64)
     """
 
     kind = "koopman"
 
-    def __init__(self, psi_layers, A, B, poles, max_cond=1e8):
+    def __init__(self, psi_layers, A, B, poles, max_cond=1e8, G=None):
         params = {}
         for i, (W, b) in enumerate(psi_layers):
             params[f"psi.{i}.weight"] = W
             params[f"psi.{i}.bias"] = b
         params["A"] = A
         params["B"] = B
-        super().__init__(params)
-        P = self.n_policies
-        K = self.params["A"].shape[-1]
-        if self.params["A"].shape != (P, K, K) or self.params["B"].shape != (P, K, 1):
-            raise ValueError(f"A must be (P, K, K) and B (P, K, 1), got {tuple(A.shape)} and "
+        if tuple(A.shape[:1]) != tuple(B.shape[:1]) or A.ndim != 3 or B.ndim != 3:
+            raise ValueError(f"A must be (P, K, K) and B (P, K, J), got {tuple(A.shape)} and "
+                             f"{tuple(B.shape)}")
+        P, K, J = B.shape
+        if A.shape != (P, K, K) or J < 1:
+            raise ValueError(f"A must be (P, K, K) and B (P, K, J), got {tuple(A.shape)} and "
                              f"{tuple(B.shape)}")
         poles = check_pole_batch(np.broadcast_to(np.asarray(poles, dtype=complex), (P, K)), n=K)
+        if J > 1:
+            if G is None:
+                G = robust_gain_parameters(A.detach(), B.detach(), poles)
+            G = torch.as_tensor(G, dtype=torch.float64)
+            if G.shape != (P, J, K):
+                raise ValueError(f"G must have shape (P, J, K) = ({P}, {J}, {K}), got "
+                                 f"{tuple(G.shape)}")
+            params["G"] = G
+        super().__init__(params)
         self.poles = poles
         self._poles_t = torch.as_tensor(poles)
         # The poles are constants: validated once here, not at every step.
@@ -173,10 +212,23 @@ class KoopmanPolicy(PolicyBatch):
         """Koopman embedding ``g = psi(y)``: ``(P, M, D)`` -> ``(P, M, K)``."""
         return mlp_forward(self.psi_layers(), y)
 
+    @property
+    def n_inputs(self):
+        """Number of inputs ``J``."""
+        return self.params["B"].shape[-1]
+
     def gain(self):
-        """Ackermann gain ``F (P, 1, K)`` and the condition of the controllability matrix ``(P,)``."""
-        return acker(self.params["A"], self.params["B"], self._poles_t, max_cond=self.max_cond,
-                     safe=True)
+        """Gain ``F (P, J, K)`` and its condition number ``(P,)``, differentiable.
+
+        Ackermann's for ``J = 1`` (the condition of the controllability
+        matrix), :func:`koopman_place.place` with the learnt ``G`` for
+        ``J > 1`` (the condition of the closed-loop eigenvectors).
+        """
+        if self.n_inputs == 1:
+            return acker(self.params["A"], self.params["B"], self._poles_t,
+                         max_cond=self.max_cond, safe=True)
+        return place(self.params["A"], self.params["B"], self.poles, G=self.params["G"],
+                     max_cond=self.max_cond, safe=True)
 
     @property
     def layer_sizes(self):
@@ -186,6 +238,12 @@ class KoopmanPolicy(PolicyBatch):
         return tuple(sizes) + (self.params["B"].shape[2],)
 
     def layers(self):
+        if self.n_inputs > 1:
+            W, b = self.psi_layers()[-1]
+            F, cond = self.gain()
+            last = (-(F @ W), -(F @ b.unsqueeze(-1)).squeeze(-1))
+            ok = torch.isfinite(cond) & (cond <= self.max_cond)
+            return self.psi_layers()[:-1] + [last], ok
         A, B, (W, b), betas = self.params["A"], self.params["B"], self.psi_layers()[-1], self._betas
         single = A.shape[0] == 1
         if single:
@@ -199,7 +257,9 @@ class KoopmanPolicy(PolicyBatch):
         return self.psi_layers()[:-1] + [last], ok
 
     def _training_layers(self):
-        if type(self).layers is not KoopmanPolicy.layers:
+        if type(self).layers is not KoopmanPolicy.layers or self.n_inputs > 1:
+            # Several inputs: autograd through place(), whose K^2 x K^2
+            # solves dominate anyway.
             return super()._training_layers()
         if self.K == 2:
             return self._training_layers_k2()
@@ -337,7 +397,7 @@ def policy_from_state(state):
         n = int(state["n_psi_layers"])
         psi = [(params[f"psi.{i}.weight"], params[f"psi.{i}.bias"]) for i in range(n)]
         return KoopmanPolicy(psi, params["A"], params["B"], state["poles"],
-                             max_cond=float(state["max_cond"]))
+                             max_cond=float(state["max_cond"]), G=params.get("G"))
     if kind == "mlp":
         n = int(state["n_layers"])
         return MLPPolicy([(params[f"{i}.weight"], params[f"{i}.bias"]) for i in range(n)])

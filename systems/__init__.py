@@ -5,14 +5,15 @@ their measurement noise, and simulates them open and closed loop.
 """
 
 from .core import ControlSystem, SimulationError
-from .library import SYSTEMS, duffing, fitzhugh_nagumo, paper_systems, rossler, vanderpol
+from .library import (PAPER_SYSTEMS, SYSTEMS, coupled_oscillators, duffing, fitzhugh_nagumo,
+                      paper_systems, rossler, vanderpol)
 
 __all__ = ["ControlSystem", "SimulationError", "vanderpol", "fitzhugh_nagumo", "duffing", "rossler",
-           "paper_systems", "SYSTEMS", "get_system"]
+           "coupled_oscillators", "paper_systems", "SYSTEMS", "PAPER_SYSTEMS", "get_system"]
 
 
 def get_system(name, **kwargs):
-    """Build a paper system by name (``"vanderpol"``, ``"fitzhugh_nagumo"``, ``"duffing"``, ``"rossler"``)."""
+    """Build a named system (``"vanderpol"``, ``"fitzhugh_nagumo"``, ``"duffing"``, ``"rossler"``, ``"coupled_oscillators"``)."""
     try:
         make = SYSTEMS[name]
     except KeyError:

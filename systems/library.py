@@ -1,10 +1,15 @@
-"""The four benchmark systems of Iwata & Kawahara, with a scalar control on x2."""
+"""The four benchmark systems of Iwata & Kawahara, with a scalar control on x2, and a two-input plant.
+
+:data:`PAPER_SYSTEMS` names the paper's four; :data:`SYSTEMS` holds every
+named plant (the paper's and :func:`coupled_oscillators`, two inputs).
+"""
 
 import casadi as ca
 
 from .core import ControlSystem
 
-__all__ = ["vanderpol", "fitzhugh_nagumo", "duffing", "rossler", "paper_systems", "SYSTEMS"]
+__all__ = ["vanderpol", "fitzhugh_nagumo", "duffing", "rossler", "coupled_oscillators",
+           "paper_systems", "SYSTEMS", "PAPER_SYSTEMS"]
 
 _VARIANTS = ("standard", "printed")
 
@@ -12,7 +17,8 @@ _VARIANTS = ("standard", "printed")
 # random control at the full input bound (the hardest case: the identification
 # data) stay within about 3e-7 of CVODES over 200 steps; the chaotic, spiking
 # Rossler attractor needs the most.
-_RK4_SUBSTEPS = {"vanderpol": 14, "fitzhugh_nagumo": 8, "duffing": 12, "rossler": 40}
+_RK4_SUBSTEPS = {"vanderpol": 14, "fitzhugh_nagumo": 8, "duffing": 12, "rossler": 40,
+                 "coupled_oscillators": 16}
 
 
 def _params(defaults, overrides, name):
@@ -30,15 +36,17 @@ def _check_variant(variant, name):
         raise ValueError(f"{name}: variant must be one of {_VARIANTS}, got {variant!r}")
 
 
-def _build(name, n, make_rhs, p, variant, state_bound, input_bound, initial_state, system_kw):
+def _build(name, n, make_rhs, p, variant, state_bound, input_bound, initial_state, system_kw,
+           n_inputs=1):
     if system_kw["rk4_substeps"] is None:
         system_kw["rk4_substeps"] = _RK4_SUBSTEPS[name]
     x = ca.SX.sym("x", n)
-    u = ca.SX.sym("u", 1)
+    u = ca.SX.sym("u", n_inputs)
     kw = dict(state_bounds=(-state_bound, state_bound), input_bounds=(-input_bound, input_bound),
               initial_state=initial_state, name=name)
     kw.update(system_kw)
-    plant = ControlSystem(states=x, inputs=u, rhs=make_rhs(x, u[0], p), **kw)
+    plant = ControlSystem(states=x, inputs=u, rhs=make_rhs(x, u[0] if n_inputs == 1 else u, p),
+                          **kw)
     plant.parameters = p
     plant.variant = variant
     return plant
@@ -174,10 +182,63 @@ def rossler(variant="standard", *, dt=0.1, noise_std=1e-2,
                        integrator_options=integrator_options))
 
 
+def coupled_oscillators(variant="standard", *, dt=0.1, noise_std=1e-2,
+                        initial_state=((-2, -2, -2, -2), (2, 2, 2, 2)), rk4_substeps=None,
+                        integrator_options=None, **params):
+    """Two Van der Pol oscillators coupled by a spring, each with its own actuator (two inputs).
+
+    ``x1' = x2``, ``x2' = a x2 (1 - x1^2) - b x1 + c (x3 - x1) + u1``,
+    ``x3' = x4``, ``x4' = a x4 (1 - x3^2) - b x3 + c (x1 - x3) + u2``, with
+    ``a = b = 1`` and the coupling ``c = 0.5``; ``x in [-10, 10]^4``,
+    ``u in [-5, 5]^2``. Not one of the paper's systems (it has no
+    ``"printed"`` form, which is accepted and is the same system): the
+    multi-input benchmark of the methods that place poles with
+    :func:`koopman_place.place`. Initial states: ``[-2, 2]^4``. Other
+    keywords as in :func:`vanderpol` (16 RK4 substeps by default).
+
+    Parameters
+    ----------
+    variant : {"standard", "printed"}
+    dt, noise_std : float
+        Sample time and measurement noise std.
+    initial_state : pair
+        Box of initial states.
+    rk4_substeps : int, optional
+        RK4 steps per `dt` of the fast path (default: 16 for this system).
+    integrator_options : dict, optional
+        CVODES options, see :class:`ControlSystem`.
+    **params
+        ``a``, ``b``, ``c``.
+
+    Examples
+    --------
+    >>> import systems
+    >>> plant = systems.coupled_oscillators(c=1.0)
+    >>> plant.n_states, plant.n_inputs, plant.n_outputs
+    (4, 2, 4)
+    >>> plant.input_bounds[1]
+    array([5., 5.])
+    """
+    _check_variant(variant, "coupled_oscillators")
+    p = _params({"a": 1.0, "b": 1.0, "c": 0.5}, params, "coupled_oscillators")
+
+    def rhs(x, u, p):
+        return ca.vertcat(x[1], p["a"] * x[1] * (1 - x[0] ** 2) - p["b"] * x[0]
+                          + p["c"] * (x[2] - x[0]) + u[0],
+                          x[3], p["a"] * x[3] * (1 - x[2] ** 2) - p["b"] * x[2]
+                          + p["c"] * (x[0] - x[2]) + u[1])
+    return _build("coupled_oscillators", 4, rhs, p, variant, 10.0, 5.0, initial_state,
+                  dict(dt=dt, noise_std=noise_std, rk4_substeps=rk4_substeps,
+                       integrator_options=integrator_options), n_inputs=2)
+
+
+#: Names of the paper's four systems (Table 1), in its order.
+PAPER_SYSTEMS = ("vanderpol", "fitzhugh_nagumo", "duffing", "rossler")
+
 SYSTEMS = {"vanderpol": vanderpol, "fitzhugh_nagumo": fitzhugh_nagumo,
-           "duffing": duffing, "rossler": rossler}
+           "duffing": duffing, "rossler": rossler, "coupled_oscillators": coupled_oscillators}
 
 
 def paper_systems(variant="standard", **kwargs):
     """The four paper systems as a dict ``name -> ControlSystem``."""
-    return {name: make(variant, **kwargs) for name, make in SYSTEMS.items()}
+    return {name: SYSTEMS[name](variant, **kwargs) for name in PAPER_SYSTEMS}

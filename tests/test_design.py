@@ -40,13 +40,13 @@ def test_every_method_trains_on_every_system(name, method):
     for v in ctrl.policy.params.values():
         assert torch.isfinite(v).all()
     u = ctrl(np.zeros((3, plant.n_outputs)))
-    assert u.shape == (3, 1) and np.isfinite(u).all()
+    assert u.shape == (3, plant.n_inputs) and np.isfinite(u).all()
     if method == "rl":
         with pytest.raises(AttributeError, match="model-free"):
             ctrl.A
         assert not hasattr(ctrl, "F")
     else:
-        assert ctrl.F.shape == (1, ctrl.A.shape[0]) and np.isfinite(ctrl.F).all()
+        assert ctrl.F.shape == (plant.n_inputs, ctrl.A.shape[0]) and np.isfinite(ctrl.F).all()
     if method in ("rl", "koopman"):
         assert ctrl.info["stop_epoch"] == 6
         assert len(ctrl.history["mean_reward"]) == 6
@@ -214,11 +214,10 @@ def test_bad_input_gives_clear_errors():
     x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 2)
     two_inputs = systems.ControlSystem(states=x, inputs=u, rhs=ca.vertcat(x[1] + u[0], u[1]),
                                        state_bounds=(-5, 5), input_bounds=(-1, 1))
-    for method in ("koopman", "sl", "sn"):
-        with pytest.raises(ValueError, match="single-input.*only method 'rl'"):
-            design_pole_placement(two_inputs, POLES, method=method)
-    rl = design_pole_placement(two_inputs, POLES, method="rl", **TINY)
-    assert rl(np.zeros(2)).shape == (2,)
+    for method in ("koopman", "sl", "sn", "rl"):
+        # Several inputs: place() instead of Ackermann (tests/test_multi_input.py).
+        two = design_pole_placement(two_inputs, POLES, method=method, **TINY)
+        assert two(np.zeros(2)).shape == (2,)
     x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
     unbounded = systems.ControlSystem(states=x, inputs=u, rhs=ca.vertcat(x[1], u))
     with pytest.raises(ValueError, match="no finite input bounds"):

@@ -16,7 +16,7 @@ def test_open_loop_matches_cvodes(name):
     rng = np.random.default_rng(0)
     x0 = plant.sample_initial_states(8, rng)
     # Uniform random control at the full bound: the hardest case, the identification data.
-    U = rng.uniform(*plant.input_bounds, size=(8, 199, 1))
+    U = rng.uniform(*plant.input_bounds, size=(8, 199, plant.n_inputs))
     _, X = plant.simulate(x0, U, noise=False)
     Xf = fast_simulator(plant).open_loop(x0, U)
     np.testing.assert_allclose(Xf, X, rtol=0, atol=1e-6)
@@ -26,14 +26,14 @@ def test_open_loop_matches_cvodes(name):
 def test_closed_loop_matches_cvodes(name):
     """Same x0, the same controls and the same noise draws give the same runs as CVODES."""
     plant = systems.SYSTEMS[name]()
-    D = plant.n_outputs
+    D, J = plant.n_outputs, plant.n_inputs
     rng = np.random.default_rng(1)
     N, T = 6, 200
-    layers = mlp_init((D, 8, 1), seeds=[3, 4])
-    sim = fast_simulator(plant, (D, 8, 1))
+    layers = mlp_init((D, 8, J), seeds=[3, 4])
+    sim = fast_simulator(plant, (D, 8, J))
     x0 = plant.sample_initial_states(N, rng)
     ey = plant.measurement_noise(rng, N, T)
-    eu = 2.0 * rng.standard_normal((N, T - 1, 1))
+    eu = 2.0 * rng.standard_normal((N, T - 1, J))
     pidx = np.array([0, 1, 0, 1, 0, 1])
     Y, U, X = sim.closed_loop(x0, flatten_layers(layers), T, pidx, ey, eu)
     # The recorded controls are the policy mean plus the exploration noise.
@@ -41,7 +41,7 @@ def test_closed_loop_matches_cvodes(name):
         for p in (0, 1):
             mine = [(W[p:p + 1], b[p:p + 1]) for W, b in layers]
             mean = mlp_forward(mine, torch.from_numpy(Y[pidx == p, :-1].reshape(1, -1, D)))
-            np.testing.assert_allclose(U[pidx == p], mean.numpy().reshape(-1, T - 1, 1) + eu[pidx == p],
+            np.testing.assert_allclose(U[pidx == p], mean.numpy().reshape(-1, T - 1, J) + eu[pidx == p],
                                        rtol=0, atol=1e-12)
     # CVODES fed the same (clipped by the plant) controls, and the same noise.
     _, Xc = plant.simulate(x0, U, noise=False)

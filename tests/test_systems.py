@@ -33,7 +33,7 @@ def test_cvodes_matches_solve_ivp(name, variant):
     plant = systems.SYSTEMS[name](variant)
     rng = np.random.default_rng(1)
     x0 = plant.sample_initial_states(1, rng)
-    U = rng.uniform(*plant.input_bounds, size=(1, 199, 1))
+    U = rng.uniform(*plant.input_bounds, size=(1, 199, plant.n_inputs))
     Y, X = plant.simulate(x0, U, noise=False)
     np.testing.assert_allclose(X, _reference(plant, x0, U), rtol=0, atol=1e-6)
     np.testing.assert_array_equal(Y, X)
