@@ -226,7 +226,11 @@ def root_locus_map(ctrl, gains=None):
     the designed poles (the targets). The locus shows how sensitive the
     placement is to the gain, the classical view of robustness to a gain
     error. Computed by :func:`control.root_locus_map` on
-    ``control.ss(A, B, F, 0, dt)``.
+    ``control.ss(A, B, F, 0, dt)`` for one input; with ``J > 1`` inputs
+    (which python-control's root locus refuses) the same scalar gain
+    scales the whole ``J x J`` loop, the loci are ``eig(A - k B F)``
+    sorted into branches as python-control sorts them, and the zeros are
+    the loop's invariant zeros.
 
     Parameters
     ----------
@@ -234,7 +238,8 @@ def root_locus_map(ctrl, gains=None):
         A model-based design (``"koopman"``, ``"sn"`` or ``"sl"``).
     gains : array_like of float, optional
         Gain scalings. ``k = 1`` is always added. Default: the gains
-        python-control chooses for the main features of the locus, plus 201
+        python-control chooses for the main features of the locus (for
+        ``J > 1``: 60 gains spaced geometrically on [2, 1e3]), plus 201
         evenly spaced gains on [0, 2] to resolve the neighbourhood of the
         design.
 
@@ -273,15 +278,24 @@ def root_locus_map(ctrl, gains=None):
     A, B, F = ctrl.A, ctrl.B, ctrl.F
     loop = control.ss(A, B, F, np.zeros((F.shape[0], B.shape[1])), ctrl.plant.dt,
                       name=f"{ctrl.plant.name}/{ctrl.method}")
+    siso = B.shape[1] == 1
     if gains is None:
-        auto = np.asarray(control.root_locus_map(loop).gains, dtype=float)
+        if siso:
+            auto = np.asarray(control.root_locus_map(loop).gains, dtype=float)
+        else:
+            auto = np.geomspace(2.0, 1e3, 60)
         k = np.concatenate([auto[np.isfinite(auto)], np.linspace(0.0, 2.0, 201)])
     else:
         k = as_float_array(gains, "gains")
         if k.ndim != 1 or k.size == 0:
             raise ValueError(f"gains must be a non-empty 1-D array, got shape {k.shape}")
     k = np.union1d(k, [1.0])
-    rldata = control.root_locus_map(loop, gains=k)
+    if siso:
+        rldata = control.root_locus_map(loop, gains=k)
+    else:
+        raw = np.linalg.eigvals(A[None] - k[:, None, None] * (B @ F)[None])
+        rldata = control.PoleZeroData(np.linalg.eigvals(A), loop.zeros(), k, raw,
+                                      dt=ctrl.plant.dt, sysname=loop.name, sys=loop)
     loci = np.asarray(rldata.loci, dtype=complex)
     return RootLocusData(gains=k, loci=loci, design_index=int(np.flatnonzero(k == 1.0)[0]),
                          open_loop=_sorted_eig(A), zeros=np.asarray(loop.zeros(), dtype=complex),
@@ -575,6 +589,9 @@ def response_plot(ctrl, n_runs=3, T=None, seed=0, *, x0=None, integrator="fast",
     if title is None:
         lam = ", ".join(f"{p.real:.3g}{p.imag:+.3g}j" for p in ctrl.poles)
         title = f"Closed loop: {plant.name}, {ctrl.method} design, target poles {{{lam}}}"
+        if len(ctrl.poles) > 2:
+            # Four or more poles do not fit on one line of the figure's width.
+            title = title.replace(", target poles", ",\ntarget poles")
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     cplt = control.ControlPlot(lines, axes, fig, legend=leg)

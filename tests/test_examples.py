@@ -13,7 +13,8 @@ FIGURES = ("pzmap", "rlocus", "response")
 
 # Every example runs in the default suite (about 10 s each on the small budget).
 CASES = [pytest.param(name, id=name)
-         for name in ("vanderpol", "fitzhugh_nagumo", "duffing", "rossler", "pendulum")]
+         for name in ("vanderpol", "fitzhugh_nagumo", "duffing", "rossler", "pendulum",
+                      "coupled_oscillators")]
 
 
 def test_every_example_is_tested():
