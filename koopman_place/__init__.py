@@ -2,7 +2,8 @@
 
 Implements Iwata & Kawahara, *Data-driven End-to-end Learning of Pole
 Placement Control for Nonlinear Dynamics via Koopman Invariant Subspaces*:
-a policy ``u = -F(A, B) psi(y)`` with ``F`` from Ackermann's formula,
+a policy ``u = -F(A, B) psi(y)`` with ``F`` from Ackermann's formula
+(from the Sylvester placement :func:`place` for several inputs),
 pretrained by Koopman-autoencoder identification and trained end to end by
 policy gradient, so that the eigenvalues Hankel DMD measures on the
 controlled nonlinear plant approach the target poles.
@@ -14,7 +15,7 @@ from .controller import PolePlacementController, load_controller
 from .design import design_many, design_pole_placement
 from .options import DesignOptions
 from .registry import MethodSpec, available_methods, get_method, register_method
-from .place import place, place_np
+from .place import gain_parameters, place, place_np, robust_gain_parameters
 from .dmd import eigenvalue_error, hankel_dmd_eigvals
 from .engine import TrainConfig, TrainResult, evaluate_policies, train_policy_gradient
 from .identification import (AutoencoderConfig, fit_koopman_autoencoder, fit_linear_model,
@@ -26,7 +27,8 @@ from .specs import PoleSpec, poles_from_spec, spec_from_poles
 
 __version__ = "0.1.0"
 
-__all__ = ["acker", "acker_np", "place", "place_np", "ControllabilityError", "hankel_dmd_eigvals",
+__all__ = ["acker", "acker_np", "place", "place_np", "robust_gain_parameters", "gain_parameters",
+           "ControllabilityError", "hankel_dmd_eigvals",
            "eigenvalue_error",
            "design_pole_placement", "design_many", "PolePlacementController", "DesignOptions",
            "load_controller", "available_methods", "get_method", "register_method", "MethodSpec",

@@ -162,7 +162,7 @@ class KoopmanPolicy(PolicyBatch):
     >>> policy.params["G"].shape
     torch.Size([1, 2, 4])
     >>> F, cond = policy.gain()
-    >>> torch.linalg.eigvals(A[0] - B[0] @ F[0]).real.sort().values
+    >>> torch.linalg.eigvals(A[0] - B[0] @ F[0].detach()).real.sort().values
     tensor([0.5000, 0.6000, 0.7000, 0.8000], dtype=torch.float64)
     """
 
