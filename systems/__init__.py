@@ -13,7 +13,7 @@ __all__ = ["ControlSystem", "SimulationError", "vanderpol", "fitzhugh_nagumo", "
 
 
 def get_system(name, **kwargs):
-    """Build a named system (``"vanderpol"``, ``"fitzhugh_nagumo"``, ``"duffing"``, ``"rossler"``, ``"coupled_oscillators"``)."""
+    """Build a named system: a key of :data:`SYSTEMS` (the paper's four and ``"coupled_oscillators"``)."""
     try:
         make = SYSTEMS[name]
     except KeyError:
