@@ -179,14 +179,14 @@ def _write(path, text):
 
 
 def _report(out, profile=None, command=None):
-    from .experiments import tables
+    from .experiments import report as results_report, tables
     rows = tables.table_rows(tables.read_records(out), profile=profile)
     table = tables.format_markdown(rows)
     _write(os.path.join(out, "table.md"), table)
     regen = command or f"koopman-place table {shlex.quote(out)} --results-md " \
                        f"{shlex.quote(os.path.join(out, 'RESULTS.md'))}"
     _write(os.path.join(out, "RESULTS.md"),
-           tables.results_markdown(out, command=regen, profile=profile))
+           results_report.results_markdown(out, command=regen, profile=profile))
     return table
 
 
@@ -235,7 +235,7 @@ def _reproduce(args, argv):
 
 
 def _table(args):
-    from .experiments import tables
+    from .experiments import report as results_report, tables
     if not os.path.isdir(os.path.join(args.dir, "runs")):
         print(f"koopman-place: error: {args.dir} holds no results (no runs/ folder)",
               file=sys.stderr)
@@ -266,7 +266,7 @@ def _table(args):
                 print(f"koopman-place: error: {extra} holds no results (no runs/ folder)",
                       file=sys.stderr)
                 return 2
-        _write(args.results_md, tables.results_markdown(
+        _write(args.results_md, results_report.results_markdown(
             args.dir, discussion=args.discussion, command=cmd, profile=args.profile,
             one_to_one=args.one_to_one, multi=args.multi))
     return 0

@@ -9,6 +9,7 @@ placement :func:`koopman_place.place`, and its free parameter ``G`` (started
 at a well-conditioned closed loop) is trained too.
 """
 
+import dataclasses
 import time
 import warnings
 
@@ -150,7 +151,10 @@ def design_koopman(plant, jobs, options, *, cache):
         psi, A, B = _stack(nxt)
         retry = KoopmanPolicy(psi, A, B, np.stack([jobs[j][0] for j in stuck]),
                               max_cond=options.max_cond)
-        retry_results = _train(plant, retry, [jobs[j] for j in stuck], options)
+        # A restart is bounded by the patience: it must beat the first run soon to matter.
+        retry_opts = dataclasses.replace(options, max_epochs=min(options.max_epochs,
+                                                                 options.patience))
+        retry_results = _train(plant, retry, [jobs[j] for j in stuck], retry_opts)
         merged = final.select(list(range(final.n_policies)))
         for i, j in enumerate(stuck):
             restarts[j] += 1

@@ -76,14 +76,15 @@ class DesignOptions:
         starts (our choice: (0.25, 0.5, 1.0)).
     restarts : int
         When training makes no progress on its start, train again from the
-        next-best start, this many times at most (our choice: 1).
+        next-best start, this many times at most (our choice: 1), each time
+        for at most ``min(max_epochs, patience)`` epochs.
     pathwise_lr : float
         Adam learning rate of the pathwise methods (our choice: 1e-3).
     pathwise_steps : int
-        Gradient steps at most of the pathwise methods (our choice: 200).
+        Gradient steps at most of the pathwise methods (our choice: 600).
     pathwise_eval_every, pathwise_patience : int
         Validation interval and patience of the pathwise methods, in steps
-        (our choice: 5 and 50).
+        (our choice: 5 and 100).
     operating_point : None, str or (array_like, array_like)
         Linearisation design only: ``(x_e, u_e)``, a rule (``"auto"``,
         ``"origin"``, ``"natural"``), or None for decision D9 of the README.
@@ -142,9 +143,9 @@ class DesignOptions:
     init_bandwidths: tuple = (0.25, 0.5, 1.0)
     restarts: int = 1
     pathwise_lr: float = 1e-3
-    pathwise_steps: int = 200
+    pathwise_steps: int = 600
     pathwise_eval_every: int = 5
-    pathwise_patience: int = 50
+    pathwise_patience: int = 100
     operating_point: object = None
     data_integrator: str = "fast"
     progress: object = None

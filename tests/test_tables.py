@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from koopman_place.experiments import tables
+from koopman_place.experiments import report as results_report, tables
 
 
 def _rec(system, abs_, arg, method, seed, mae, profile="quick"):
@@ -132,14 +132,14 @@ def _results_dir(tmp_path):
 
 def test_results_markdown_reads_the_discussion_from_its_own_file(tmp_path):
     out = _results_dir(tmp_path)
-    text = tables.results_markdown(str(out))
+    text = results_report.results_markdown(str(out))
     assert "do not edit by hand" in text and "## Summary (generated)" in text
     assert "Ours is bold in 1 of 1 rows" in text and "No discussion yet" in text
     assert "<!-- BEGIN DISCUSSION" in text and "<!-- END DISCUSSION -->" in text
     (out / "discussion.md").write_text("Our SL is better than the paper's because ...\n")
-    text = tables.results_markdown(str(out))
+    text = results_report.results_markdown(str(out))
     assert "Our SL is better than the paper's because ..." in text
     other = tmp_path / "elsewhere.md"
     other.write_text("Written elsewhere.")
-    assert "Written elsewhere." in tables.results_markdown(str(out), discussion=str(other))
+    assert "Written elsewhere." in results_report.results_markdown(str(out), discussion=str(other))
     assert os.path.exists(out / "discussion.md")

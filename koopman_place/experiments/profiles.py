@@ -2,6 +2,8 @@
 
 import dataclasses
 
+from systems import PAPER_SYSTEMS
+
 
 
 
@@ -14,8 +16,6 @@ TARGETS = ((1.0, 0.0), (1.0, 0.1), (1.0, 0.2), (1.0, 0.3), (0.96, 0.2), (0.92, 0
 #: The 4-pole targets of the multi-input sweep, as ``(abs1, arg1, abs2, arg2)``.
 MULTI_INPUT_TARGETS = ((0.96, 0.2, 0.92, 0.1), (1.0, 0.2, 0.96, 0.1), (0.92, 0.3, 0.9, 0.2))
 
-#: The systems of the paper's Table 1 (the default of a sweep).
-PAPER_SYSTEMS = ("vanderpol", "fitzhugh_nagumo", "duffing", "rossler")
 
 #: Methods run together in one unit, in this order (koopman reuses the SN fits of sn).
 METHOD_GROUPS = (("sl", "linearize"), ("sn", "koopman", "pathwise"), ("rl",), ("rl-pathwise",))
