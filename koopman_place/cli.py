@@ -30,7 +30,7 @@ import sys
 
 __all__ = ["main", "build_parser"]
 
-_METHOD_ALIASES = {"ours": "koopman", "koopman": "koopman", "sl": "sl", "sn": "sn", "rl": "rl"}
+_METHOD_ALIASES = {"ours": "koopman"}
 
 
 def _target(text):
@@ -56,11 +56,13 @@ def _positive_int(text):
 
 
 def _method(text):
-    try:
-        return _METHOD_ALIASES[text.lower()]
-    except KeyError:
+    from .registry import available_methods
+    name = _METHOD_ALIASES.get(text.lower(), text.lower())
+    if name not in available_methods():
         raise argparse.ArgumentTypeError(
-            f"unknown method {text!r}; choose from ours (= koopman), sl, sn, rl") from None
+            f"unknown method {text!r}; choose from ours (= koopman), "
+            f"{', '.join(available_methods())}")
+    return name
 
 
 def _setting(text):
@@ -94,7 +96,8 @@ def build_parser():
                    choices=["vanderpol", "fitzhugh_nagumo", "duffing", "rossler"],
                    help="subset of systems (default: all four)")
     r.add_argument("--methods", nargs="+", type=_method, metavar="METHOD",
-                   help="subset of methods: ours (= koopman), sl, sn, rl (default: all)")
+                   help="subset of methods: ours (= koopman), sl, sn, rl, linearize, pathwise, "
+                        "rl-pathwise, or any registered one (default: all)")
     r.add_argument("--targets", nargs="+", type=_target, metavar="ABS:ARG",
                    help="targets as |lambda|:arg lambda (default: the paper's six)")
     r.add_argument("--seeds", type=_positive_int, metavar="N", help="experiments per cell (seeds 0..N-1; "
