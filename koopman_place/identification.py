@@ -8,6 +8,8 @@ the proposed method is pretrained with it, so it lives in the core.
 """
 
 import dataclasses
+import math
+import numbers
 
 import numpy as np
 import torch
@@ -69,9 +71,15 @@ def fit_linear_model(Y, U):
     return theta[:D].T.copy(), theta[D:].T.copy()
 
 
+_SOLVERS = ("adam", "segments", "bfgs")
+
+
 @dataclasses.dataclass
 class AutoencoderConfig:
     """Settings of the Koopman autoencoder (SN) fit.
+
+    The paper gives the architecture and the loss but no training details;
+    every setting not marked "paper" is our choice.
 
     Attributes
     ----------
@@ -84,28 +92,117 @@ class AutoencoderConfig:
     weights : tuple of float
         Weights of (reconstruction, latent prediction, measurement prediction)
         errors. Our choice: (1, 1, 1); the paper does not give them.
-    lr : float
-        Adam learning rate (1e-3, as in the rest of the paper).
+    solver : {"adam", "segments", "bfgs"}
+        ``"adam"`` (default): Adam on minibatches of `batch_size` random
+        windows at a constant `lr`. ``"segments"``: Adam on minibatches of
+        `batch_segments` segments of `segment_windows` consecutive windows,
+        with the fused loss and a step size decaying (cosine) from `lr` to 0
+        over `max_steps` steps; about 12 times faster at the defaults, but
+        its held-out loss is 1.5 to 3 times higher. ``"bfgs"``: full-batch
+        BFGS, one iteration per epoch, each fit with its own inverse-Hessian
+        estimate and line search; it needs about 500 iterations to match
+        ``"adam"``. See ``benchmarks/bench_sn_fit.py``.
+    lr : float or None
+        Adam step size; None: 1e-3 for ``"adam"`` (as in the rest of the
+        paper), 1e-2 (the peak) for ``"segments"``. Not used by ``"bfgs"``.
     batch_size : int
-        Windows per Adam step (our choice: 128).
+        Windows per step of ``"adam"`` (our choice: 128).
+    segment_windows : int
+        Windows per segment of ``"segments"`` (our choice: 14, so that a
+        sequence of T = 200 splits into 14 segments for L = 4).
+    batch_segments : int
+        Segments per step of ``"segments"`` (our choice: 32, 448 windows).
+    max_steps : int
+        Step budget of ``"segments"`` (our choice: 2,000); the cosine
+        decays over ``min(max_steps, max_epochs * steps per epoch)``.
     max_epochs : int
-        Passes over the training windows at most (our choice: 200).
+        Passes over the training data at most (our choice: 200); for
+        ``"bfgs"``, iterations at most.
     patience : int
-        Stop after this many epochs without improvement of the held-out
-        loss (our choice: 20); the best parameters are kept.
+        Stop a fit after this many epochs without improvement of its
+        held-out loss (our choice: 20); the best parameters are kept.
+    tol : float
+        ``"segments"`` and ``"bfgs"`` also stop a fit whose best held-out
+        loss fell by less than this fraction over the last `patience`
+        epochs (our choice: 1e-3). 0 turns the rule off.
     validation_fraction : float
         Share of the sequences held out for early stopping (our choice: 0.2).
+
+    Raises
+    ------
+    TypeError, ValueError
+        On a field of the wrong type or out of range, naming the field.
+
+    Examples
+    --------
+    >>> AutoencoderConfig().resolved_lr
+    0.001
+    >>> AutoencoderConfig(solver="segments").resolved_lr
+    0.01
     """
 
     K: int = 2
     hidden: int = 8
     horizon: int = 4
     weights: tuple = (1.0, 1.0, 1.0)
-    lr: float = 1e-3
+    solver: str = "adam"
+    lr: object = None
     batch_size: int = 128
+    segment_windows: int = 14
+    batch_segments: int = 32
+    max_steps: int = 2000
     max_epochs: int = 200
     patience: int = 20
+    tol: float = 1e-3
     validation_fraction: float = 0.2
+
+    @property
+    def resolved_lr(self):
+        """The step size the solver uses (`lr`, or the solver's default when `lr` is None)."""
+        if self.lr is not None:
+            return self.lr
+        return 1e-3 if self.solver == "adam" else 1e-2
+
+    def __post_init__(self):
+        for name in ("K", "hidden", "horizon", "batch_size", "segment_windows", "batch_segments", "max_steps",
+                     "max_epochs", "patience"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+                raise TypeError(f"AutoencoderConfig.{name} must be an int, got {value!r}")
+            if value < 1:
+                raise ValueError(f"AutoencoderConfig.{name} must be >= 1, got {value!r}")
+            setattr(self, name, int(value))
+        for name in ("lr", "validation_fraction", "tol"):
+            value = getattr(self, name)
+            if name == "lr" and value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise TypeError(f"AutoencoderConfig.{name} must be a real number, got {value!r}")
+            setattr(self, name, float(value))
+        if self.lr is not None and not (np.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"AutoencoderConfig.lr must be a positive finite number, got {self.lr!r}")
+        if not 0 < self.validation_fraction < 1:
+            raise ValueError(f"AutoencoderConfig.validation_fraction must lie in (0, 1), "
+                             f"got {self.validation_fraction!r}")
+        if not (np.isfinite(self.tol) and self.tol >= 0):
+            raise ValueError(f"AutoencoderConfig.tol must be a finite number >= 0, got {self.tol!r}")
+        try:
+            weights = tuple(self.weights)
+        except TypeError:
+            raise TypeError(f"AutoencoderConfig.weights must be a sequence of 3 numbers, "
+                            f"got {self.weights!r}") from None
+        if len(weights) != 3:
+            raise ValueError(f"AutoencoderConfig.weights must have 3 entries (reconstruction, "
+                             f"latent prediction, measurement prediction), got {len(weights)}")
+        if any(isinstance(w, bool) or not isinstance(w, numbers.Real) for w in weights):
+            raise TypeError(f"AutoencoderConfig.weights must be real numbers, got {weights!r}")
+        weights = tuple(float(w) for w in weights)
+        if not all(np.isfinite(w) and w >= 0 for w in weights) or sum(weights) == 0:
+            raise ValueError(f"AutoencoderConfig.weights must be finite, >= 0 and not all 0, "
+                             f"got {weights!r}")
+        self.weights = weights
+        if self.solver not in _SOLVERS:
+            raise ValueError(f"AutoencoderConfig.solver must be one of {_SOLVERS}, got {self.solver!r}")
 
 
 @dataclasses.dataclass
@@ -202,7 +299,8 @@ def fit_koopman_autoencoder(Y, U, seeds, config=None):
     ``w2 |dec(ghat_{t+l}) - y_{t+l}|^2`` (measurement prediction), where
     ``ghat_{t+l} = A ghat_{t+l-1} + B u_{t+l-1}``, ``ghat_t = g_t``, for
     ``l = 1..L``. Measurements are standardised per channel during the fit.
-    Training is minibatch Adam, with early stopping on the held-out sequences.
+    Training is minibatch Adam by default (see `AutoencoderConfig.solver`
+    for the alternatives), with early stopping on the held-out sequences.
 
     Examples
     --------
@@ -213,8 +311,12 @@ def fit_koopman_autoencoder(Y, U, seeds, config=None):
     (torch.Size([1, 2, 2]), torch.Size([1, 2, 1]))
     """
     config = AutoencoderConfig() if config is None else config
+    if not isinstance(config, AutoencoderConfig):
+        raise TypeError(f"config must be an AutoencoderConfig, got {type(config).__name__}")
     seeds = [int(s) for s in np.atleast_1d(seeds)]
     P = len(seeds)
+    if P == 0:
+        raise ValueError("seeds must not be empty")
     Y = as_float_array(Y, "Y")
     U = as_float_array(U, "U")
     if Y.ndim == 3:
@@ -242,8 +344,7 @@ def fit_koopman_autoencoder(Y, U, seeds, config=None):
     tr_idx = torch.from_numpy(perms[:, n_val:])
     va_idx = torch.from_numpy(perms[:, :n_val])
     ar = torch.arange(P)[:, None]
-    y_tr, u_tr = _windows(Yn[ar, tr_idx], Ut[ar, tr_idx], L)
-    y_va, u_va = _windows(Yn[ar, va_idx], Ut[ar, va_idx], L)
+    data = {"train": (Yn[ar, tr_idx], Ut[ar, tr_idx]), "validation": (Yn[ar, va_idx], Ut[ar, va_idx])}
 
     psi = mlp_init((D, config.hidden, K), seeds)
     dec = mlp_init((K, config.hidden, D), [s + 1_000_003 for s in seeds])
@@ -254,14 +355,47 @@ def fit_koopman_autoencoder(Y, U, seeds, config=None):
                       for g in gens]).requires_grad_(True)
     params = [t for layer in psi + dec for t in layer] + [A, Bm]
 
-    opt = BatchedAdam(params, lr=config.lr)
+    train = {"segments": _train_adam_segments, "bfgs": _train_bfgs, "adam": _train_adam}[config.solver]
+    best, best_val, best_epoch, hist_tr, hist_va = train(params, len(psi), data, seeds, config)
+
+    with torch.no_grad():
+        it = iter(best)
+        psi_b = [(next(it), next(it)) for _ in psi]
+        dec_b = [(next(it), next(it)) for _ in dec]
+        A_b, B_b = next(it), next(it)
+        # Fold the standardisation into the first encoder and last decoder layer.
+        mu_t = torch.from_numpy(mu)
+        sd_t = torch.from_numpy(sd)
+        W0, b0 = psi_b[0]
+        psi_b[0] = (W0 / sd_t[:, None, :], b0 - (W0 @ (mu_t / sd_t).unsqueeze(-1)).squeeze(-1))
+        Wl, bl = dec_b[-1]
+        dec_b[-1] = (Wl * sd_t[:, :, None], bl * sd_t + mu_t)
+    return AutoencoderFit(psi_layers=[(W.clone(), b.clone()) for W, b in psi_b],
+                          decoder_layers=[(W.clone(), b.clone()) for W, b in dec_b],
+                          A=A_b.clone(), B=B_b.clone(), best_epoch=best_epoch,
+                          validation_loss=best_val,
+                          history={"train_loss": hist_tr, "validation_loss": hist_va})
+
+
+def _train_adam(params, n_psi, data, seeds, config):
+    """Minibatch Adam over windows, early stopping per epoch (``solver="adam"``)."""
+    P = len(seeds)
+    L = config.horizon
+    ar = torch.arange(P)[:, None]
+    y_tr, u_tr = _windows(*data["train"], L)
+    y_va, u_va = _windows(*data["validation"], L)
+    psi = [tuple(params[2 * i:2 * i + 2]) for i in range(n_psi)]
+    dec = [tuple(params[2 * i:2 * i + 2]) for i in range(n_psi, (len(params) - 2) // 2)]
+    A, Bm = params[-2:]
+
+    opt = BatchedAdam(params, lr=config.resolved_lr)
     best = [p.detach().clone() for p in params]
     best_val = np.full(P, np.inf)
     best_epoch = np.zeros(P, dtype=np.int64)
     active = np.ones(P, dtype=bool)
     hist_tr = np.full((P, config.max_epochs), np.nan)
     hist_va = np.full((P, config.max_epochs), np.nan)
-    weights = tuple(float(w) for w in config.weights)
+    weights = config.weights
 
     n_windows = y_tr.shape[1]
     batch = min(config.batch_size, n_windows)
@@ -296,23 +430,273 @@ def fit_koopman_autoencoder(Y, U, seeds, config=None):
         active &= (epoch + 1 - best_epoch) < config.patience
         if not active.any():
             break
+    n = epoch + 1
+    return best, best_val, best_epoch, hist_tr[:, :n], hist_va[:, :n]
 
-    n_epochs = epoch + 1
+
+def _per_sequence(layers, N):
+    """Stacked layers ``(P, ...)`` repeated for each of `N` sequences: ``(P * N, ...)``."""
+    return [(W.unsqueeze(1).expand(-1, N, -1, -1).reshape(-1, *W.shape[1:]),
+             b.unsqueeze(1).expand(-1, N, -1).reshape(-1, b.shape[-1])) for W, b in layers]
+
+
+def _sequence_losses(psi, dec, A, B, Y, U, L, weights):
+    """Per-model loss ``(P,)`` of all windows of whole sequences ``Y (P, N, T, D)``, ``U (P, N, T-1, J)``.
+
+    It equals :func:`_losses` on the windows of the sequences, with fewer
+    operations and no window copies: every sample is encoded and
+    reconstructed once (a sample lies in up to ``L + 1`` windows, so its
+    reconstruction error is weighted by that count), and the prediction
+    targets are strided views of the sequences.
+    """
+    P, N, T, D = Y.shape
+    W = T - L
+    t = np.arange(T)
+    count = np.minimum(t, W - 1) - np.maximum(0, t - L) + 1        # windows holding sample t
+    rec_weight = torch.from_numpy(count / (N * W * (L + 1) * D))
+    # One small matrix product per sequence: batched GEMM whatever P is (so a fit does
+    # not depend on its batch-mates) and several times faster than one tall product.
+    psi, dec = _per_sequence(psi, N), _per_sequence(dec, N)
+    g = mlp_forward(psi, Y.reshape(P * N, T, D))
+    K = g.shape[-1]
+    rec = mlp_forward(dec, g).reshape(P, N, T, D)
+    g = g.reshape(P, N, T, K)
+    loss_rec = (((rec - Y) ** 2).sum(-1) * rec_weight).sum((1, 2))
+    Bu = U @ B.transpose(1, 2).unsqueeze(1)                            # (P, N, T-1, K)
+    At = A.transpose(1, 2).unsqueeze(1)
+    gh = g[:, :, :W]
+    preds = []
+    loss_lat = 0.0
+    for step in range(L):
+        gh = gh @ At + Bu[:, :, step:step + W]
+        preds.append(gh)
+        loss_lat = loss_lat + ((gh - g[:, :, step + 1:step + 1 + W]) ** 2).sum((1, 2, 3))
+    loss_lat = loss_lat / (N * L * W * K)
+    gh = torch.stack(preds, dim=2)                                      # (P, N, L, W, K)
+    y_target = Y.unfold(2, W, 1)[:, :, 1:].transpose(-1, -2)           # a view (P, N, L, W, D)
+    pred = mlp_forward(dec, gh.reshape(P * N, L * W, K)).reshape(P, N, L, W, D)
+    loss_pred = ((pred - y_target) ** 2).mean((1, 2, 3, 4))
+    w = weights
+    return w[0] * loss_rec + w[1] * loss_lat + w[2] * loss_pred
+
+
+class _SequenceLoss:
+    """:func:`_sequence_losses` of fixed data over flat parameters ``theta (P, n)``."""
+
+    def __init__(self, params, n_psi, Y, U, L, weights):
+        self.shapes = [tuple(p.shape[1:]) for p in params]
+        self.sizes = [int(np.prod(s)) for s in self.shapes]
+        self.n_psi = n_psi
+        self.Y, self.U, self.L, self.weights = Y, U, L, weights
+
+    def split(self, theta):
+        P = theta.shape[0]
+        parts = [t.reshape((P,) + s) for t, s in zip(torch.split(theta, self.sizes, dim=1), self.shapes)]
+        k = 2 * self.n_psi
+        psi = list(zip(parts[0:k:2], parts[1:k:2]))
+        dec = list(zip(parts[k:-2:2], parts[k + 1:-2:2]))
+        return psi, dec, parts[-2], parts[-1]
+
+    def __call__(self, theta):
+        return _sequence_losses(*self.split(theta), self.Y, self.U, self.L, self.weights)
+
+    def value_and_grad(self, theta):
+        theta = theta.detach().requires_grad_(True)
+        loss = self(theta)
+        (grad,) = torch.autograd.grad(loss.sum(), theta)
+        return loss.detach(), grad
+
+
+def _rowdot(a, b):
+    return (a * b).sum(-1)
+
+
+def _train_bfgs(params, n_psi, data, seeds, config):
+    """Full-batch BFGS, one inverse Hessian and line search per fit (``solver="bfgs"``).
+
+    Every quantity is computed row by row, so a fit's iterates do not depend
+    on its batch-mates; a fit that has stopped keeps its parameters.
+    """
+    P = len(seeds)
+    L = config.horizon
+    f_train = _SequenceLoss(params, n_psi, *data["train"], L, config.weights)
+    f_val = _SequenceLoss(params, n_psi, *data["validation"], L, config.weights)
+    theta = torch.cat([p.detach().reshape(P, -1) for p in params], dim=1)
+    n = theta.shape[1]
+    max_iter = config.max_epochs
+    eye = torch.eye(n, dtype=theta.dtype).expand(P, n, n)
+    n_pairs = torch.zeros(P, dtype=torch.long)
+    col = lambda x: x.unsqueeze(-1)  # noqa: E731
+
+    f, g = f_train.value_and_grad(theta)
+    H = eye * torch.clamp(1.0 / g.abs().sum(1), max=1.0).view(P, 1, 1)
     with torch.no_grad():
-        it = iter(best)
-        psi_b = [(next(it), next(it)) for _ in psi]
-        dec_b = [(next(it), next(it)) for _ in dec]
-        A_b, B_b = next(it), next(it)
-        # Fold the standardisation into the first encoder and last decoder layer.
-        mu_t = torch.from_numpy(mu)
-        sd_t = torch.from_numpy(sd)
-        W0, b0 = psi_b[0]
-        psi_b[0] = (W0 / sd_t[:, None, :], b0 - (W0 @ (mu_t / sd_t).unsqueeze(-1)).squeeze(-1))
-        Wl, bl = dec_b[-1]
-        dec_b[-1] = (Wl * sd_t[:, :, None], bl * sd_t + mu_t)
-    return AutoencoderFit(psi_layers=[(W.clone(), b.clone()) for W, b in psi_b],
-                          decoder_layers=[(W.clone(), b.clone()) for W, b in dec_b],
-                          A=A_b.clone(), B=B_b.clone(), best_epoch=best_epoch,
-                          validation_loss=best_val,
-                          history={"train_loss": hist_tr[:, :n_epochs],
-                                   "validation_loss": hist_va[:, :n_epochs]})
+        val = f_val(theta).numpy()
+    best = theta.clone()
+    best_val = np.where(np.isfinite(val), val, np.inf)
+    best_it = np.zeros(P, dtype=np.int64)
+    run_best = np.full((P, max_iter + 1), np.inf)
+    run_best[:, 0] = best_val
+    hist_tr = np.full((P, max_iter), np.nan)
+    hist_va = np.full((P, max_iter), np.nan)
+    active = np.isfinite(f.numpy()) & torch.isfinite(g).all(1).numpy()
+    it = 0
+    for it in range(1, max_iter + 1):
+        if not active.any():
+            it -= 1
+            break
+        act = torch.from_numpy(active)
+        first = torch.clamp(1.0 / g.abs().sum(1), max=1.0)
+        d = -(H @ g.unsqueeze(-1)).squeeze(-1)
+        gd = _rowdot(g, d)
+        restart = ~(gd < 0)
+        if restart.any():
+            # Not a descent direction: forget the curvature pairs, take a scaled gradient step.
+            d = torch.where(col(restart), -col(first) * g, d)
+            H = torch.where(restart.view(P, 1, 1), eye * col(col(first)), H)
+            n_pairs = torch.where(restart, 0, n_pairs)
+            gd = _rowdot(g, d)
+        # Backtracking (Armijo) line search, each fit with its own step.
+        step = torch.ones(P, dtype=theta.dtype)
+        searching = act.clone()
+        theta_new, f_new, g_new = theta.clone(), f.clone(), g.clone()
+        for _ in range(30):
+            trial = torch.where(col(searching), theta + col(step) * d, theta)
+            ft, gt = f_train.value_and_grad(trial)
+            ok = searching & torch.isfinite(ft) & torch.isfinite(gt).all(1) & (ft <= f + 1e-4 * step * gd)
+            theta_new = torch.where(col(ok), trial, theta_new)
+            f_new = torch.where(ok, ft, f_new)
+            g_new = torch.where(col(ok), gt, g_new)
+            searching &= ~ok
+            if not searching.any():
+                break
+            step = torch.where(searching, 0.5 * step, step)
+        moved = act & ~searching
+        s, y = theta_new - theta, g_new - g
+        sy = _rowdot(s, y)
+        store = moved & (sy > 1e-10 * torch.sqrt(_rowdot(s, s) * _rowdot(y, y)))
+        if store.any():
+            # BFGS update of the inverse Hessian; the first pair also rescales it.
+            r_ = 1.0 / torch.where(store, sy, 1.0)
+            fresh = store & (n_pairs == 0)
+            scale = sy / torch.where(store, _rowdot(y, y), 1.0)
+            H0 = torch.where(fresh.view(P, 1, 1), eye * col(col(scale)), H)
+            V = eye - col(col(r_)) * (s.unsqueeze(-1) * y.unsqueeze(-2))
+            Hn = V @ H0 @ V.transpose(1, 2) + col(col(r_)) * (s.unsqueeze(-1) * s.unsqueeze(-2))
+            H = torch.where(store.view(P, 1, 1), Hn, H)
+            n_pairs = n_pairs + store.long()
+        theta, f, g = theta_new, f_new, g_new
+        with torch.no_grad():
+            val = f_val(theta).numpy()
+        mv = moved.numpy()
+        hist_tr[mv, it - 1] = f.numpy()[mv]
+        hist_va[mv, it - 1] = val[mv]
+        improved = mv & (val < best_val)
+        if improved.any():
+            best_val[improved] = val[improved]
+            best_it[improved] = it
+            best = torch.where(col(torch.from_numpy(improved)), theta, best)
+        run_best[:, it] = best_val
+        active &= mv & ~_stalled(run_best, it, config)
+    best_epoch = best_it
+    params_best = [t.reshape((P,) + s) for t, s in zip(torch.split(best, f_train.sizes, dim=1), f_train.shapes)]
+    return params_best, best_val, best_epoch, hist_tr[:, :it], hist_va[:, :it]
+
+
+def _segments(Y, U, L, b):
+    """Cut sequences into segments of `b` windows (``b + L`` samples), every window in one segment.
+
+    A last segment per sequence ends at the last window when ``b`` does not
+    divide the number of windows (its first windows then lie in two segments).
+    """
+    P, N, T, D = Y.shape
+    W = T - L
+    b = min(b, W)
+    starts = list(range(0, W - b + 1, b))
+    if starts[-1] + b < W:
+        starts.append(W - b)
+    ys = torch.stack([Y[:, :, s:s + b + L] for s in starts], dim=2)      # (P, N, S, b+L, D)
+    us = torch.stack([U[:, :, s:s + b + L - 1] for s in starts], dim=2)
+    return (ys.reshape(P, N * len(starts), b + L, D).contiguous(),
+            us.reshape(P, N * len(starts), b + L - 1, U.shape[-1]).contiguous())
+
+
+def _train_adam_segments(params, n_psi, data, seeds, config):
+    """Adam on minibatches of short segments, cosine step size (``solver="segments"``).
+
+    The fused :func:`_sequence_losses` on a segment of ``b`` windows encodes
+    ``b + L`` samples instead of ``(L + 1) b``, and the segments are cut
+    once, so a step of a few hundred windows costs little more than a step
+    of 128 windows of :func:`_train_adam`. Each epoch uses every segment once.
+    """
+    P = len(seeds)
+    L = config.horizon
+    Y_tr, U_tr = _segments(*data["train"], L, config.segment_windows)
+    Y_va, U_va = data["validation"]
+    psi = [tuple(params[2 * i:2 * i + 2]) for i in range(n_psi)]
+    dec = [tuple(params[2 * i:2 * i + 2]) for i in range(n_psi, (len(params) - 2) // 2)]
+    A, Bm = params[-2:]
+    weights = config.weights
+    n_seq = Y_tr.shape[1]
+    batch = min(config.batch_segments, n_seq)
+    per_epoch = max(1, n_seq // batch)
+    n_steps = min(config.max_steps, config.max_epochs * per_epoch)
+    n_epochs = -(-n_steps // per_epoch)
+    peak = config.resolved_lr
+    opt = BatchedAdam(params, lr=peak)
+    best = [p.detach().clone() for p in params]
+    best_val = np.full(P, np.inf)
+    best_epoch = np.zeros(P, dtype=np.int64)
+    run_best = np.full((P, n_epochs + 1), np.inf)
+    active = np.ones(P, dtype=bool)
+    hist_tr = np.full((P, n_epochs), np.nan)
+    hist_va = np.full((P, n_epochs), np.nan)
+    ar = torch.arange(P)[:, None]
+    shuffles = [np.random.default_rng([s, 13]) for s in seeds]
+    step = 0
+    for epoch in range(n_epochs):
+        # Each fit shuffles its own segments, so a fit does not depend on its batch-mates.
+        order = torch.from_numpy(np.stack([g.permutation(n_seq) for g in shuffles]))
+        train_loss = torch.zeros(P, dtype=torch.float64)
+        n_done = 0
+        for k in range(per_epoch):
+            if step >= n_steps:
+                break
+            opt.lr = 0.5 * peak * (1.0 + math.cos(math.pi * step / n_steps))
+            sel = order[:, k * batch:(k + 1) * batch]
+            opt.zero_grad()
+            loss = _sequence_losses(psi, dec, A, Bm, Y_tr[ar, sel], U_tr[ar, sel], L, weights)
+            loss.sum().backward()
+            grads = torch.cat([p.grad.reshape(P, -1) for p in params], dim=1)
+            finite = torch.isfinite(loss) & torch.isfinite(grads).all(1)
+            opt.step(finite & torch.from_numpy(active))
+            train_loss += loss.detach()
+            step += 1
+            n_done += 1
+        with torch.no_grad():
+            val = _sequence_losses(psi, dec, A, Bm, Y_va, U_va, L, weights).numpy()
+        hist_tr[:, epoch] = np.where(active, train_loss.numpy() / max(n_done, 1), np.nan)
+        hist_va[:, epoch] = np.where(active, val, np.nan)
+        improved = active & (val < best_val)
+        if improved.any():
+            best_val[improved] = val[improved]
+            best_epoch[improved] = epoch + 1
+            m = torch.from_numpy(improved)
+            with torch.no_grad():
+                for b, p in zip(best, params):
+                    b.copy_(torch.where(m.view((-1,) + (1,) * (p.dim() - 1)), p, b))
+        run_best[:, epoch + 1] = best_val
+        active &= ~_stalled(run_best, epoch + 1, config)
+        if not active.any():
+            break
+    n = epoch + 1
+    return best, best_val, best_epoch, hist_tr[:, :n], hist_va[:, :n]
+
+
+def _stalled(run_best, done, config):
+    """Fits whose best held-out loss fell by less than `tol` (relative) in the last `patience` epochs."""
+    if done < config.patience:
+        return np.zeros(run_best.shape[0], dtype=bool)
+    before = run_best[:, done - config.patience]
+    with np.errstate(invalid="ignore"):
+        return ~(run_best[:, done] < before * (1.0 - config.tol)) & np.isfinite(before)

@@ -1,0 +1,164 @@
+"""The Koopman autoencoder (SN) fit: its loss, its solvers, batching, seeding and config checks."""
+
+import numpy as np
+import pytest
+import torch
+
+from koopman_place.identification import (AutoencoderConfig, _losses, _segments, _sequence_losses,
+                                          _windows, fit_koopman_autoencoder)
+from koopman_place.nn import mlp_init
+
+SOLVERS = ["segments", "bfgs", "adam"]
+SMALL = dict(max_epochs=6, max_steps=12, batch_segments=4, segment_windows=5, batch_size=16)
+
+
+def _koopman_linear_data(N=12, T=30, seed=0):
+    """Measurements y = C g of a latent linear system g+ = A g + B u: exactly Koopman-linear."""
+    rng = np.random.default_rng(seed)
+    A = np.array([[0.95, 0.2], [-0.2, 0.95]])
+    B = np.array([[0.0], [0.3]])
+    C = np.array([[1.0, 0.5], [-0.3, 1.2]])
+    U = rng.uniform(-1, 1, (N, T - 1, 1))
+    g = np.zeros((N, T, 2))
+    g[:, 0] = rng.uniform(-1, 1, (N, 2))
+    for t in range(T - 1):
+        g[:, t + 1] = g[:, t] @ A.T + U[:, t] @ B.T
+    return g @ C.T, U, A
+
+
+def _random_model(D=2, K=2, J=1, P=2, seed=0):
+    psi = mlp_init((D, 8, K), range(seed, seed + P))
+    dec = mlp_init((K, 8, D), range(seed + 10, seed + 10 + P))
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(P, K, K, generator=g, dtype=torch.float64) * 0.5
+    B = torch.randn(P, K, J, generator=g, dtype=torch.float64)
+    return psi, dec, A, B
+
+
+@pytest.mark.parametrize("weights", [(1.0, 1.0, 1.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0),
+                                     (0.3, 2.0, 0.7)])
+def test_fused_sequence_loss_equals_the_loss_of_all_windows(weights):
+    rng = np.random.default_rng(1)
+    Y = torch.from_numpy(rng.standard_normal((2, 3, 17, 2)))
+    U = torch.from_numpy(rng.standard_normal((2, 3, 16, 1)))
+    psi, dec, A, B = _random_model()
+    with torch.no_grad():
+        ref = _losses(psi, dec, A, B, *_windows(Y, U, 4), weights)
+        ours = _sequence_losses(psi, dec, A, B, Y, U, 4, weights)
+    np.testing.assert_allclose(ours.numpy(), ref.numpy(), rtol=1e-12)
+
+
+def test_fused_loss_gradient_matches_finite_differences():
+    rng = np.random.default_rng(2)
+    Y = torch.from_numpy(rng.standard_normal((1, 2, 12, 2)))
+    U = torch.from_numpy(rng.standard_normal((1, 2, 11, 1)))
+    psi, dec, A, B = _random_model(P=1)
+    A.requires_grad_(True)
+    _sequence_losses(psi, dec, A, B, Y, U, 3, (1.0, 1.0, 1.0)).sum().backward()
+    h = 1e-6
+    fd = np.zeros((2, 2))
+    with torch.no_grad():
+        for i in range(2):
+            for j in range(2):
+                E = torch.zeros_like(A)
+                E[0, i, j] = h
+                fd[i, j] = (_sequence_losses(psi, dec, A + E, B, Y, U, 3, (1.0, 1.0, 1.0))
+                            - _sequence_losses(psi, dec, A - E, B, Y, U, 3, (1.0, 1.0, 1.0))).item() / (2 * h)
+    np.testing.assert_allclose(A.grad[0].numpy(), fd, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("b", [4, 5, 13, 100])
+def test_segments_hold_every_window(b):
+    rng = np.random.default_rng(3)
+    L, T = 4, 17
+    Y = torch.from_numpy(rng.standard_normal((2, 3, T, 2)))
+    U = torch.from_numpy(rng.standard_normal((2, 3, T - 1, 1)))
+    ys, us = _segments(Y, U, L, b)
+    yw, uw = _windows(Y, U, L)
+    ysw, usw = _windows(ys, us, L)
+    for p in range(2):
+        ours = {tuple(np.round(w.numpy().ravel(), 12)) for w in ysw[p]}
+        ref = {tuple(np.round(w.numpy().ravel(), 12)) for w in yw[p]}
+        assert ours == ref
+    assert ys.shape[2] == min(b, T - L) + L and us.shape[2] == ys.shape[2] - 1
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_fit_recovers_a_koopman_linear_system(solver):
+    Y, U, A = _koopman_linear_data()
+    budget = {"segments": dict(max_epochs=1500, max_steps=1500), "bfgs": dict(max_epochs=150),
+              "adam": dict(max_epochs=150, lr=1e-2)}[solver]
+    cfg = AutoencoderConfig(solver=solver, patience=10_000, tol=0.0, **budget)
+    fit = fit_koopman_autoencoder(Y, U, seeds=[0], config=cfg)
+    h = fit.history["validation_loss"][0]
+    assert fit.validation_loss[0] < h[0] / 20
+    # The latent matrix is only defined up to a similarity: compare eigenvalues.
+    np.testing.assert_allclose(np.sort_complex(np.linalg.eigvals(fit.A[0].numpy())),
+                               np.sort_complex(np.linalg.eigvals(A)), atol=0.05)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_same_seed_same_fit(solver):
+    Y, U, _ = _koopman_linear_data()
+    cfg = AutoencoderConfig(solver=solver, **SMALL)
+    a = fit_koopman_autoencoder(Y, U, [4], cfg)
+    b = fit_koopman_autoencoder(Y, U, [4], cfg)
+    c = fit_koopman_autoencoder(Y, U, [5], cfg)
+    for x, y in zip(a.psi_layers + a.decoder_layers, b.psi_layers + b.decoder_layers):
+        assert torch.equal(x[0], y[0]) and torch.equal(x[1], y[1])
+    assert torch.equal(a.A, b.A) and torch.equal(a.B, b.B)
+    assert not torch.equal(a.A, c.A)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_a_fit_does_not_depend_on_its_batch_mates(solver):
+    Y, U, _ = _koopman_linear_data()
+    rng = np.random.default_rng(9)
+    Ys = np.stack([Y, Y + 0.1 * rng.standard_normal(Y.shape), Y[::-1].copy()])
+    Us = np.stack([U, U, U[::-1].copy()])
+    cfg = AutoencoderConfig(solver=solver, **SMALL)
+    many = fit_koopman_autoencoder(Ys, Us, [3, 8, 1], cfg)
+    for j, seed in enumerate([3, 8, 1]):
+        one = fit_koopman_autoencoder(Ys[j:j + 1], Us[j:j + 1], [seed], cfg)
+        got = many.select([j])
+        for x, y in zip(one.psi_layers + one.decoder_layers, got.psi_layers + got.decoder_layers):
+            np.testing.assert_allclose(x[0].numpy(), y[0].numpy(), rtol=0, atol=1e-10)
+            np.testing.assert_allclose(x[1].numpy(), y[1].numpy(), rtol=0, atol=1e-10)
+        np.testing.assert_allclose(one.A.numpy(), got.A.numpy(), rtol=0, atol=1e-10)
+        np.testing.assert_allclose(one.B.numpy(), got.B.numpy(), rtol=0, atol=1e-10)
+        assert one.best_epoch[0] == got.best_epoch[0]
+        np.testing.assert_allclose(one.validation_loss, got.validation_loss, rtol=1e-10)
+
+
+def test_early_stop_triggers_and_keeps_the_best_parameters():
+    Y, U, _ = _koopman_linear_data()
+    cfg = AutoencoderConfig(solver="segments", max_epochs=200, max_steps=100_000, patience=5, tol=0.5)
+    fit = fit_koopman_autoencoder(Y, U, [0], cfg)
+    n = fit.history["validation_loss"].shape[1]
+    assert n < 200
+    assert fit.validation_loss[0] == np.nanmin(fit.history["validation_loss"][0])
+
+
+@pytest.mark.parametrize("field, value, exc", [
+    ("batch_size", 0, ValueError), ("horizon", 0, ValueError), ("hidden", 0, ValueError),
+    ("max_epochs", 0, ValueError), ("K", -1, ValueError), ("patience", 0, ValueError),
+    ("max_steps", 0, ValueError), ("batch_segments", 0, ValueError),
+    ("segment_windows", 0, ValueError), ("hidden", 2.5, TypeError), ("batch_size", True, TypeError),
+    ("weights", (1.0, 1.0), ValueError), ("weights", (1.0, -1.0, 1.0), ValueError),
+    ("weights", (0.0, 0.0, 0.0), ValueError), ("weights", 3.0, TypeError),
+    ("weights", ("a", 1, 1), TypeError), ("lr", "fast", TypeError), ("lr", 0.0, ValueError),
+    ("lr", float("nan"), ValueError), ("tol", -1.0, ValueError),
+    ("validation_fraction", 1.0, ValueError), ("solver", "sgd", ValueError),
+])
+def test_bad_config_values_name_the_field(field, value, exc):
+    with pytest.raises(exc, match=field):
+        AutoencoderConfig(**{field: value})
+
+
+def test_config_resolves_the_solver_step_size():
+    assert AutoencoderConfig().resolved_lr == 1e-3
+    assert AutoencoderConfig(solver="segments").resolved_lr == 1e-2
+    assert AutoencoderConfig(lr=3e-3).resolved_lr == 3e-3
+    assert AutoencoderConfig(weights=[1, 2, 3]).weights == (1.0, 2.0, 3.0)
+    with pytest.raises(TypeError, match="config"):
+        fit_koopman_autoencoder(np.zeros((3, 10, 2)), np.zeros((3, 9, 1)), [0], config={"K": 2})
