@@ -1,8 +1,9 @@
-"""The SN (Koopman autoencoder) fit: the default solver against minibatch Adam.
+"""The SN (Koopman autoencoder) fit: a candidate solver against the default minibatch Adam.
 
-For each (system, seed) it fits one autoencoder (P = 1, the defaults of
-``design_pole_placement``) with ``AutoencoderConfig(solver="adam")`` (the
-earlier fit) and with the default solver, on the same data
+For each (system, seed) it fits one autoencoder (P = 1, the settings of
+``design_pole_placement`` at its defaults) with ``AutoencoderConfig(solver="adam")``
+(the default, "old") and with a candidate ("new", by default
+``solver="segments"``), on the same data
 ``plant.random_control_data(100, 200, seed)``, and reports
 
 - the fit times (wall and CPU) and their ratio old / new, measured in the
@@ -15,10 +16,10 @@ Run from the repository root, e.g.::
 
     python benchmarks/bench_sn_fit.py
     python benchmarks/bench_sn_fit.py --systems vanderpol duffing --seeds 0 1 --targets 1.0,0.2
-    python benchmarks/bench_sn_fit.py --new solver=bfgs,max_epochs=100
+    python benchmarks/bench_sn_fit.py --new "solver='bfgs',max_epochs=500"
 
-``--new`` takes ``field=value`` pairs of :class:`AutoencoderConfig` for the
-new fit (default: the defaults). ``--cache DIR`` keeps the old fits on disk
+``--new`` and ``--old`` take ``field=value`` pairs of :class:`AutoencoderConfig`
+(values as Python literals). ``--cache DIR`` keeps the old fits on disk
 between runs (the old fit takes tens of seconds per seed).
 """
 
