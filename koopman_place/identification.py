@@ -72,7 +72,7 @@ def fit_linear_model(Y, U):
     return theta[:D].T.copy(), theta[D:].T.copy()
 
 
-_SOLVERS = ("adam", "segments", "bfgs")
+_SOLVERS = ("adam", "adam-autograd", "segments", "bfgs")
 
 
 @dataclasses.dataclass
@@ -93,9 +93,12 @@ class AutoencoderConfig:
     weights : tuple of float
         Weights of (reconstruction, latent prediction, measurement prediction)
         errors. Our choice: (1, 1, 1); the paper does not give them.
-    solver : {"adam", "segments", "bfgs"}
+    solver : {"adam", "adam-autograd", "segments", "bfgs"}
         ``"adam"`` (default): Adam on minibatches of `batch_size` random
-        windows at a constant `lr`. ``"segments"``: Adam on minibatches of
+        windows at a constant `lr`, with the loss gradient written out by
+        hand (numpy, float64). ``"adam-autograd"``: the same algorithm with
+        the gradient from torch autograd (the reference; the two agree to
+        rounding and "adam" is about ten times faster). ``"segments"``: Adam on minibatches of
         `batch_segments` segments of `segment_windows` consecutive windows,
         with the fused loss and a step size decaying (cosine) from `lr` to 0
         over `max_steps` steps; about 12 times faster at the defaults, but
@@ -104,7 +107,7 @@ class AutoencoderConfig:
         estimate and line search; it needs about 500 iterations to match
         ``"adam"``. See ``benchmarks/bench_sn_fit.py``.
     lr : float or None
-        Adam step size; None: 1e-3 for ``"adam"`` (as in the rest of the
+        Adam step size; None: 1e-3 for ``"adam"`` and ``"adam-autograd"`` (as in the rest of the
         paper), 1e-2 (the peak) for ``"segments"``. Not used by ``"bfgs"``.
     batch_size : int
         Windows per step of ``"adam"`` (our choice: 128).
@@ -162,7 +165,7 @@ class AutoencoderConfig:
         """The step size the solver uses (`lr`, or the solver's default when `lr` is None)."""
         if self.lr is not None:
             return self.lr
-        return 1e-3 if self.solver == "adam" else 1e-2
+        return 1e-3 if self.solver in ("adam", "adam-autograd") else 1e-2
 
     def __post_init__(self):
         for name in ("K", "hidden", "horizon", "batch_size", "segment_windows", "batch_segments", "max_steps",
@@ -356,7 +359,8 @@ def fit_koopman_autoencoder(Y, U, seeds, config=None):
                       for g in gens]).requires_grad_(True)
     params = [t for layer in psi + dec for t in layer] + [A, Bm]
 
-    train = {"segments": _train_adam_segments, "bfgs": _train_bfgs, "adam": _train_adam}[config.solver]
+    train = {"segments": _train_adam_segments, "bfgs": _train_bfgs, "adam": _train_adam,
+             "adam-autograd": _train_adam_autograd}[config.solver]
     best, best_val, best_epoch, hist_tr, hist_va = train(params, len(psi), data, seeds, config)
 
     with torch.no_grad():
@@ -378,8 +382,302 @@ def fit_koopman_autoencoder(Y, U, seeds, config=None):
                           history={"train_loss": hist_tr, "validation_loss": hist_va})
 
 
+def _theta_layout(D, K, J, H):
+    """Shapes of the blocks of the flat parameter vector of the hand-written SN gradient.
+
+    Every affine map carries its bias as a last column (``[W | b]``), so one
+    matrix product gives both; the latent model is ``[A | 0 | B]`` acting on
+    ``[g, 1, u]``, whose zero column keeps a zero gradient (Adam leaves it at 0).
+    """
+    return [(H, D + 1), (K, H + 1), (H, K + 1), (D, H + 1), (K, K + 1 + J)]
+
+
+def _theta_views(theta, D, K, J, H):
+    out, o = [], 0
+    for r, c in _theta_layout(D, K, J, H):
+        out.append(theta[..., o:o + r * c].reshape(theta.shape[:-1] + (r, c)))
+        o += r * c
+    return out
+
+
+def _to_theta(params, D, K, J, H):
+    """Torch parameters ``(W1, b1, W2, b2, V1, c1, V2, c2, A, B)`` (leading P) -> ``theta (P, n)``."""
+    P = params[0].shape[0]
+    theta = np.zeros((P, sum(r * c for r, c in _theta_layout(D, K, J, H))))
+    arrays = [p.detach().numpy() for p in params]
+    views = _theta_views(theta, D, K, J, H)
+    for view, W, b in zip(views[:4], arrays[0:8:2], arrays[1:8:2]):
+        view[..., :-1] = W
+        view[..., -1] = b
+    views[4][..., :K] = arrays[8]
+    views[4][..., K + 1:] = arrays[9]
+    return theta
+
+
+def _from_theta(theta, D, K, J, H):
+    """The inverse of :func:`_to_theta`: a list of torch tensors with leading P."""
+    views = _theta_views(theta, D, K, J, H)
+    out = []
+    for view in views[:4]:
+        out += [view[..., :-1], view[..., -1]]
+    out += [views[4][..., :K], views[4][..., K + 1:]]
+    return [torch.from_numpy(np.ascontiguousarray(a)) for a in out]
+
+
+def _window_arrays(Y, U, L):
+    """Windows of one fit's sequences ``Y (N, T, D)``, ``U (N, T-1, J)`` for :class:`_SNGradient`.
+
+    Returns ``X (N*(T-L), L+1, D+1)``, the samples of each window in the order
+    ``y_1 .. y_L, y_0`` with a column of ones, and ``Uw (N*(T-L), L, J)``;
+    window ``n*(T-L) + t`` starts at sample ``t`` of sequence ``n``, as in :func:`_windows`.
+    """
+    N, T, D = Y.shape
+    W = T - L
+    idx = np.arange(W)[:, None] + np.array(list(range(1, L + 1)) + [0])
+    X = np.ones((N, W, L + 1, D + 1))
+    X[..., :D] = Y[:, idx]
+    Uw = U[:, np.arange(W)[:, None] + np.arange(L)]
+    return X.reshape(N * W, L + 1, D + 1), Uw.reshape(N * W, L, U.shape[-1])
+
+
+def _point_major(X, Uw):
+    """Windows ``(S, M, L+1, D+1)``, ``(S, M, L, J)`` -> ``(S, (L+1) M, D+1)``, ``(S, L, M, J)``."""
+    S, M, L1, D1 = X.shape
+    return (np.ascontiguousarray(X.transpose(0, 2, 1, 3)).reshape(S, L1 * M, D1),
+            np.ascontiguousarray(Uw.transpose(0, 2, 1, 3)))
+
+
+class _SNGradient:
+    """The SN loss of :func:`_losses` and its gradient on `M` windows, written out by hand.
+
+    One fit, float64 numpy, every buffer preallocated: a minibatch step is a
+    fixed sequence of about forty numpy calls on arrays of a few thousand
+    numbers, against some three hundred torch operations forward and
+    backward through autograd. The parameters are read from, and the
+    gradient written to, views of the flat vectors `theta` and `grad`
+    (layout :func:`_theta_layout`), so Adam updates them in place.
+
+    The points of a window are kept point-major in one latent buffer ``Z``
+    of ``2L + 1`` rows of ``M`` windows: ``g(y_1) .. g(y_L), g(y_0)``, then
+    the predictions ``ghat_1 .. ghat_L``; its columns are ``[g, 1, u]``, so
+    the decoder reads ``[g, 1]`` and each prediction step reads the row
+    before it whole.
+    """
+
+    def __init__(self, M, D, K, J, H, L, weights, theta, grad=None):
+        self.M, self.D, self.L = M, D, L
+        L1, n = L + 1, 2 * L + 1
+        C = K + 1 + J
+        views = _theta_views(theta[0], D, K, J, H)
+        self.W1aT, self.W2aT, self.V1aT, self.V2aT, self.ABT = [v.T for v in views]
+        self.W2a, self.V2a = views[1], views[3]
+        self.V1, self.A = views[2][:, :K], views[4][:, :K]
+        # Buffers with a constant column of ones: ReLU keeps it at one.
+        self.H1 = np.zeros((L1 * M, H + 1))
+        self.H1[:, H] = 1.0
+        self.Q1 = np.zeros((n * M, H + 1))
+        self.Q1[:, H] = 1.0
+        self.Z = np.zeros((n, M, C))
+        self.Z[..., K] = 1.0
+        self.H1h, self.Q1h = self.H1[:, :H], self.Q1[:, :H]
+        Zf = self.Z.reshape(n * M, C)
+        self.Zd, self.Genc = Zf[:, :K + 1], Zf[:L1 * M, :K]
+        self.Zu = self.Z[L:n - 1, :, K + 1:]
+        self.roll = [(self.Z[L + l], self.Z[L1 + l, :, :K]) for l in range(L)]
+        self.lat_a, self.lat_b = self.Z[L1:, :, :K], self.Z[:L, :, :K]
+        self.Out = np.zeros((n * M, D))
+        self.E3 = self.Out.reshape(n, M, D)
+        self.dOut = np.zeros((n * M, D))
+        self.dOut3 = self.dOut.reshape(n, M, D)
+        self.Elat = np.zeros((L, M, K))
+        self.dlat = np.zeros((L, M, K))
+        w0, w1, w2 = weights
+        # Twice the weight of each squared error: the gradient is E * cw, the loss (E . E cw) / 2.
+        self.cw = np.empty((n, 1, 1))
+        self.cw[:L1] = 2 * w0 / (M * L1 * D)
+        self.cw[L1:] = 2 * w2 / (M * L * D)
+        self.clat = 2 * w1 / (M * L * K)
+        self.has_grad = grad is not None
+        if grad is None:
+            return
+        g = _theta_views(grad[0], D, K, J, H)
+        self.gW1a, self.gW2a, self.gV1a, self.gV2a, self.gAB = g
+        self.gAB_zero = self.gAB[:, K]
+        self.dZ = np.zeros((n * M, K))
+        dZ3 = self.dZ.reshape(n, M, K)
+        self.dGT, self.dGHT = self.dZ[:L1 * M].T, self.dZ[L1 * M:].T
+        self.dG = self.dZ[:L1 * M]
+        self.Zin = Zf[L * M:(n - 1) * M]
+        self.dQ = np.zeros((n * M, H + 1))
+        self.Qm = np.zeros((n * M, H + 1))
+        self.dQhT, self.dQh = self.dQ[:, :H].T, self.dQ[:, :H]
+        self.dH = np.zeros((L1 * M, H + 1))
+        self.Hm = np.zeros((L1 * M, H + 1))
+        self.dHhT = self.dH[:, :H].T
+        self.dOutT = self.dOut.T
+        self.back = [(dZ3[L + l], dZ3[L1 + l]) for l in reversed(range(L))]
+        self.dlat_a, self.dlat_b = dZ3[L1:], dZ3[:L]
+        self.tmp = np.zeros((M, K))
+
+    def __call__(self, X, U, grad=True):
+        """The loss (float) on windows ``X ((L+1) M, D+1)``, ``U (L, M, J)`` (:func:`_point_major`).
+
+        With `grad`, the gradient is written into the `grad` vector given at construction.
+        """
+        mm, L1, D = np.matmul, self.L + 1, self.D
+        mm(X, self.W1aT, out=self.H1h)
+        np.maximum(self.H1, 0.0, out=self.H1)
+        mm(self.H1, self.W2aT, out=self.Genc)
+        np.copyto(self.Zu, U)
+        for src, dst in self.roll:
+            mm(src, self.ABT, out=dst)
+        mm(self.Zd, self.V1aT, out=self.Q1h)
+        np.maximum(self.Q1, 0.0, out=self.Q1)
+        mm(self.Q1, self.V2aT, out=self.Out)
+        X3 = X.reshape(L1, self.M, D + 1)
+        E3 = self.E3
+        np.subtract(E3[:L1], X3[..., :D], out=E3[:L1])
+        np.subtract(E3[L1:], X3[:L1 - 1, :, :D], out=E3[L1:])
+        np.multiply(E3, self.cw, out=self.dOut3)
+        np.subtract(self.lat_a, self.lat_b, out=self.Elat)
+        np.multiply(self.Elat, self.clat, out=self.dlat)
+        loss = 0.5 * (float(np.vdot(self.Out, self.dOut)) + float(np.vdot(self.Elat, self.dlat)))
+        if not grad:
+            return loss
+        # Decoder, then the latent errors, then back through the prediction steps, then the encoder.
+        mm(self.dOutT, self.Q1, out=self.gV2a)
+        mm(self.dOut, self.V2a, out=self.dQ)
+        np.greater(self.Q1, 0.0, out=self.Qm)
+        np.multiply(self.dQ, self.Qm, out=self.dQ)
+        mm(self.dQhT, self.Zd, out=self.gV1a)
+        mm(self.dQh, self.V1, out=self.dZ)
+        self.dlat_a += self.dlat
+        self.dlat_b -= self.dlat
+        tmp = self.tmp
+        for dst, src in self.back:
+            mm(src, self.A, out=tmp)
+            dst += tmp
+        mm(self.dGHT, self.Zin, out=self.gAB)
+        self.gAB_zero[...] = 0.0
+        mm(self.dGT, self.H1, out=self.gW2a)
+        mm(self.dG, self.W2a, out=self.dH)
+        np.greater(self.H1, 0.0, out=self.Hm)
+        np.multiply(self.dH, self.Hm, out=self.dH)
+        mm(self.dHhT, X, out=self.gW1a)
+        return loss
+
+
+class _FlatAdam:
+    """:class:`BatchedAdam` for one fit on a flat numpy vector, updated in place.
+
+    The same formula in the same order of operations, so given the same
+    gradients it gives the same parameters to the last bit.
+    """
+
+    def __init__(self, theta, lr, betas=(0.9, 0.999), eps=1e-8):
+        self.theta, self.lr, (self.beta1, self.beta2), self.eps = theta, lr, betas, eps
+        self.m = np.zeros_like(theta)
+        self.v = np.zeros_like(theta)
+        self.tmp = np.zeros_like(theta)
+        self.den = np.zeros_like(theta)
+        self.steps = 0
+
+    def step(self, g):
+        self.steps += 1
+        bc1 = 1 - self.beta1 ** float(self.steps)
+        bc2 = 1 - self.beta2 ** float(self.steps)
+        m, v, tmp, den = self.m, self.v, self.tmp, self.den
+        m *= self.beta1
+        np.multiply(g, 1 - self.beta1, out=tmp)
+        m += tmp
+        v *= self.beta2
+        np.multiply(g, g, out=tmp)
+        tmp *= 1 - self.beta2
+        v += tmp
+        np.sqrt(v, out=den)
+        den /= np.sqrt(bc2)
+        den += self.eps
+        np.multiply(m, self.lr / bc1, out=tmp)
+        tmp /= den
+        self.theta -= tmp
+
+
 def _train_adam(params, n_psi, data, seeds, config):
-    """Minibatch Adam over windows, early stopping per epoch (``solver="adam"``)."""
+    """Minibatch Adam over windows, early stopping per epoch (``solver="adam"``).
+
+    The algorithm of :func:`_train_adam_autograd` (same initialisation,
+    minibatches, Adam and stopping rule) with the gradient of
+    :class:`_SNGradient`. The fits run one after the other: each owns its
+    shuffles and its stopping epoch, so a fit does not depend on its
+    batch-mates, and a fit that has stopped costs nothing.
+    """
+    if n_psi != 2 or len(params) != 10:
+        raise ValueError("solver='adam' supports one hidden layer in encoder and decoder; "
+                         "use solver='adam-autograd'")
+    P = len(seeds)
+    L = config.horizon
+    H, D = params[0].shape[1:]
+    K, J = params[9].shape[1:]
+    Ytr, Utr = (t.numpy() for t in data["train"])
+    Yva, Uva = (t.numpy() for t in data["validation"])
+    theta0 = _to_theta(params, D, K, J, H)
+    best = np.empty_like(theta0)
+    best_val = np.full(P, np.inf)
+    best_epoch = np.zeros(P, dtype=np.int64)
+    hist_tr = np.full((P, config.max_epochs), np.nan)
+    hist_va = np.full((P, config.max_epochs), np.nan)
+    n_epochs = 0
+    for p in range(P):
+        out = _fit_one_adam(theta0[p:p + 1], Ytr[p], Utr[p], Yva[p], Uva[p], seeds[p], config, D, K, J, H)
+        best[p], best_val[p], best_epoch[p], tr, va = out
+        hist_tr[p, :len(tr)] = tr
+        hist_va[p, :len(va)] = va
+        n_epochs = max(n_epochs, len(tr))
+    return (_from_theta(best, D, K, J, H), best_val, best_epoch,
+            hist_tr[:, :n_epochs], hist_va[:, :n_epochs])
+
+
+def _fit_one_adam(theta, Ytr, Utr, Yva, Uva, seed, config, D, K, J, H):
+    L = config.horizon
+    theta = theta.copy()
+    grad = np.zeros_like(theta)
+    X_tr, U_tr = _window_arrays(Ytr, Utr, L)
+    X_va, U_va = _window_arrays(Yva, Uva, L)
+    X_va, U_va = _point_major(X_va[None], U_va[None])
+    n_windows = X_tr.shape[0]
+    batch = min(config.batch_size, n_windows)
+    n_steps = max(1, n_windows // batch)
+    f_tr = _SNGradient(batch, D, K, J, H, L, config.weights, theta, grad)
+    f_va = _SNGradient(X_va.shape[1] // (L + 1), D, K, J, H, L, config.weights, theta)
+    opt = _FlatAdam(theta, config.resolved_lr)
+    best, best_val, best_epoch = theta[0].copy(), np.inf, 0
+    hist_tr, hist_va = [], []
+    shuffle = np.random.default_rng([seed, 13])
+    gflat = grad[0]
+    for epoch in range(config.max_epochs):
+        order = shuffle.permutation(n_windows)[:n_steps * batch]
+        Xe, Ue = _point_major(X_tr[order].reshape(n_steps, batch, L + 1, D + 1),
+                              U_tr[order].reshape(n_steps, batch, L, J))
+        train_loss = 0.0
+        for step in range(n_steps):
+            loss = f_tr(Xe[step], Ue[step])
+            # A step whose loss or gradient is not finite is skipped, as in BatchedAdam's mask.
+            if np.isfinite(loss + gflat.sum()):
+                opt.step(grad)
+            train_loss += loss
+        val = f_va(X_va[0], U_va[0], grad=False)
+        hist_tr.append(train_loss / n_steps)
+        hist_va.append(val)
+        if val < best_val:
+            best_val, best_epoch = val, epoch + 1
+            best[:] = theta[0]
+        if epoch + 1 - best_epoch >= config.patience:
+            break
+    return best, best_val, best_epoch, np.array(hist_tr), np.array(hist_va)
+
+
+def _train_adam_autograd(params, n_psi, data, seeds, config):
+    """Minibatch Adam over windows, early stopping per epoch, torch autograd (``solver="adam-autograd"``)."""
     P = len(seeds)
     L = config.horizon
     ar = torch.arange(P)[:, None]
