@@ -10,6 +10,7 @@ the proposed method is pretrained with it, so it lives in the core.
 import dataclasses
 import math
 import numbers
+import types
 
 import numpy as np
 import torch
@@ -499,6 +500,7 @@ class _SNGradient:
         self.clat = 2 * w1 / (M * L * K)
         self.has_grad = grad is not None
         if grad is None:
+            self._torch_views()
             return
         g = _theta_views(grad[0], D, K, J, H)
         self.gW1a, self.gW2a, self.gV1a, self.gV2a, self.gAB = g
@@ -509,62 +511,89 @@ class _SNGradient:
         self.dG = self.dZ[:L1 * M]
         self.Zin = Zf[L * M:(n - 1) * M]
         self.dQ = np.zeros((n * M, H + 1))
-        self.Qm = np.zeros((n * M, H + 1))
         self.dQhT, self.dQh = self.dQ[:, :H].T, self.dQ[:, :H]
         self.dH = np.zeros((L1 * M, H + 1))
-        self.Hm = np.zeros((L1 * M, H + 1))
         self.dHhT = self.dH[:, :H].T
         self.dOutT = self.dOut.T
         self.back = [(dZ3[L + l], dZ3[L1 + l]) for l in reversed(range(L))]
         self.dlat_a, self.dlat_b = dZ3[L1:], dZ3[:L]
         self.tmp = np.zeros((M, K))
 
-    def __call__(self, X, U, grad=True):
+        self._torch_views()
+
+    def _torch_views(self):
+        # The large matrix products, ReLUs and masks run in torch, on the same memory:
+        # for these shapes torch's kernels are cheaper than numpy's; the small
+        # and strided operations stay in numpy, where a call costs less.
+        tv = _torch_view
+        self.t = types.SimpleNamespace(**{name: tv(getattr(self, name)) for name in (
+            "W1aT", "W2aT", "V1aT", "V2aT", "W2a", "V2a", "V1", "H1", "Q1", "H1h", "Q1h", "Zd", "Genc",
+            "Out", "dOut", "dOut3", "E3", "cw")})
+        self.t.roll = [(tv(a), tv(b)) for a, b in self.roll]
+        self.t.ABT = tv(self.ABT)
+        if self.has_grad:
+            for name in ("dOutT", "gV2a", "dQ", "dQh", "dQhT", "gV1a", "dZ", "dGT", "gW2a", "dG", "dH",
+                         "gW1a", "dHhT"):
+                setattr(self.t, name, tv(getattr(self, name)))
+
+    def __call__(self, X, U, Xt, grad=True):
         """The loss (float) on windows ``X ((L+1) M, D+1)``, ``U (L, M, J)`` (:func:`_point_major`).
 
-        With `grad`, the gradient is written into the `grad` vector given at construction.
+        `Xt` is `X` as a torch tensor (the same memory). With `grad`, the
+        gradient is written into the `grad` vector given at construction.
         """
-        mm, L1, D = np.matmul, self.L + 1, self.D
-        mm(X, self.W1aT, out=self.H1h)
+        mm, t, L1, D = torch.mm, self.t, self.L + 1, self.D
+        mm(Xt, t.W1aT, out=t.H1h)
         np.maximum(self.H1, 0.0, out=self.H1)
-        mm(self.H1, self.W2aT, out=self.Genc)
+        mm(t.H1, t.W2aT, out=t.Genc)
         np.copyto(self.Zu, U)
-        for src, dst in self.roll:
-            mm(src, self.ABT, out=dst)
-        mm(self.Zd, self.V1aT, out=self.Q1h)
-        np.maximum(self.Q1, 0.0, out=self.Q1)
-        mm(self.Q1, self.V2aT, out=self.Out)
+        for src, dst in t.roll:
+            mm(src, t.ABT, out=dst)
+        mm(t.Zd, t.V1aT, out=t.Q1h)
+        t.Q1.clamp_min_(0.0)
+        mm(t.Q1, t.V2aT, out=t.Out)
         X3 = X.reshape(L1, self.M, D + 1)
         E3 = self.E3
         np.subtract(E3[:L1], X3[..., :D], out=E3[:L1])
         np.subtract(E3[L1:], X3[:L1 - 1, :, :D], out=E3[L1:])
-        np.multiply(E3, self.cw, out=self.dOut3)
+        torch.mul(t.E3, t.cw, out=t.dOut3)
         np.subtract(self.lat_a, self.lat_b, out=self.Elat)
         np.multiply(self.Elat, self.clat, out=self.dlat)
         loss = 0.5 * (float(np.vdot(self.Out, self.dOut)) + float(np.vdot(self.Elat, self.dlat)))
         if not grad:
             return loss
         # Decoder, then the latent errors, then back through the prediction steps, then the encoder.
-        mm(self.dOutT, self.Q1, out=self.gV2a)
-        mm(self.dOut, self.V2a, out=self.dQ)
-        np.greater(self.Q1, 0.0, out=self.Qm)
-        np.multiply(self.dQ, self.Qm, out=self.dQ)
-        mm(self.dQhT, self.Zd, out=self.gV1a)
-        mm(self.dQh, self.V1, out=self.dZ)
+        mm(t.dOutT, t.Q1, out=t.gV2a)
+        mm(t.dOut, t.V2a, out=t.dQ)
+        _relu_backward(t.dQ, t.Q1, 0.0, grad_input=t.dQ)
+        mm(t.dQhT, t.Zd, out=t.gV1a)
+        mm(t.dQh, t.V1, out=t.dZ)
         self.dlat_a += self.dlat
         self.dlat_b -= self.dlat
         tmp = self.tmp
         for dst, src in self.back:
-            mm(src, self.A, out=tmp)
+            np.matmul(src, self.A, out=tmp)
             dst += tmp
-        mm(self.dGHT, self.Zin, out=self.gAB)
+        np.matmul(self.dGHT, self.Zin, out=self.gAB)
         self.gAB_zero[...] = 0.0
-        mm(self.dGT, self.H1, out=self.gW2a)
-        mm(self.dG, self.W2a, out=self.dH)
-        np.greater(self.H1, 0.0, out=self.Hm)
-        np.multiply(self.dH, self.Hm, out=self.dH)
-        mm(self.dHhT, X, out=self.gW1a)
+        mm(t.dGT, t.H1, out=t.gW2a)
+        mm(t.dG, t.W2a, out=t.dH)
+        _relu_backward(t.dH, t.H1, 0.0, grad_input=t.dH)
+        mm(t.dHhT, Xt, out=t.gW1a)
         return loss
+
+
+# grad_input = grad where the ReLU output is > 0, else 0: the mask and the product in one call.
+_relu_backward = torch.ops.aten.threshold_backward.grad_input
+
+
+def _torch_view(a):
+    """A torch tensor on the memory of the numpy array (or view) `a`."""
+    base = a
+    while isinstance(base.base, np.ndarray):
+        base = base.base
+    offset = (a.__array_interface__["data"][0] - base.__array_interface__["data"][0]) // a.itemsize
+    return torch.as_strided(torch.from_numpy(base), a.shape, [s // a.itemsize for s in a.strides], offset)
 
 
 class _FlatAdam:
@@ -644,6 +673,7 @@ def _fit_one_adam(theta, Ytr, Utr, Yva, Uva, seed, config, D, K, J, H):
     X_tr, U_tr = _window_arrays(Ytr, Utr, L)
     X_va, U_va = _window_arrays(Yva, Uva, L)
     X_va, U_va = _point_major(X_va[None], U_va[None])
+    X_va_t = torch.from_numpy(X_va[0])
     n_windows = X_tr.shape[0]
     batch = min(config.batch_size, n_windows)
     n_steps = max(1, n_windows // batch)
@@ -658,14 +688,15 @@ def _fit_one_adam(theta, Ytr, Utr, Yva, Uva, seed, config, D, K, J, H):
         order = shuffle.permutation(n_windows)[:n_steps * batch]
         Xe, Ue = _point_major(X_tr[order].reshape(n_steps, batch, L + 1, D + 1),
                               U_tr[order].reshape(n_steps, batch, L, J))
+        Xet = torch.from_numpy(Xe)
         train_loss = 0.0
         for step in range(n_steps):
-            loss = f_tr(Xe[step], Ue[step])
+            loss = f_tr(Xe[step], Ue[step], Xet[step])
             # A step whose loss or gradient is not finite is skipped, as in BatchedAdam's mask.
             if np.isfinite(loss + gflat.sum()):
                 opt.step(grad)
             train_loss += loss
-        val = f_va(X_va[0], U_va[0], grad=False)
+        val = f_va(X_va[0], U_va[0], X_va_t, grad=False)
         hist_tr.append(train_loss / n_steps)
         hist_va.append(val)
         if val < best_val:
