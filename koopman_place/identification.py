@@ -529,8 +529,6 @@ class _SNGradient:
         self.t = types.SimpleNamespace(**{name: tv(getattr(self, name)) for name in (
             "W1aT", "W2aT", "V1aT", "V2aT", "W2a", "V2a", "V1", "H1", "Q1", "H1h", "Q1h", "Zd", "Genc",
             "Out", "dOut", "dOut3", "E3", "cw")})
-        self.t.roll = [(tv(a), tv(b)) for a, b in self.roll]
-        self.t.ABT = tv(self.ABT)
         if self.has_grad:
             for name in ("dOutT", "gV2a", "dQ", "dQh", "dQhT", "gV1a", "dZ", "dGT", "gW2a", "dG", "dH",
                          "gW1a", "dHhT"):
@@ -547,8 +545,8 @@ class _SNGradient:
         np.maximum(self.H1, 0.0, out=self.H1)
         mm(t.H1, t.W2aT, out=t.Genc)
         np.copyto(self.Zu, U)
-        for src, dst in t.roll:
-            mm(src, t.ABT, out=dst)
+        for src, dst in self.roll:
+            np.matmul(src, self.ABT, out=dst)
         mm(t.Zd, t.V1aT, out=t.Q1h)
         t.Q1.clamp_min_(0.0)
         mm(t.Q1, t.V2aT, out=t.Out)
@@ -613,8 +611,11 @@ class _FlatAdam:
 
     def step(self, g):
         self.steps += 1
-        bc1 = 1 - self.beta1 ** float(self.steps)
-        bc2 = 1 - self.beta2 ** float(self.steps)
+        # The bias corrections as BatchedAdam forms them, on a one-element array:
+        # numpy's array power and Python's float power differ in the last bit.
+        s = np.full((1, 1), float(self.steps))
+        c1 = float((self.lr / (1 - self.beta1 ** s))[0, 0])
+        c2 = float(np.sqrt(1 - self.beta2 ** s)[0, 0])
         m, v, tmp, den = self.m, self.v, self.tmp, self.den
         m *= self.beta1
         np.multiply(g, 1 - self.beta1, out=tmp)
@@ -624,9 +625,9 @@ class _FlatAdam:
         tmp *= 1 - self.beta2
         v += tmp
         np.sqrt(v, out=den)
-        den /= np.sqrt(bc2)
+        den /= c2
         den += self.eps
-        np.multiply(m, self.lr / bc1, out=tmp)
+        np.multiply(m, c1, out=tmp)
         tmp /= den
         self.theta -= tmp
 
@@ -684,16 +685,22 @@ def _fit_one_adam(theta, Ytr, Utr, Yva, Uva, seed, config, D, K, J, H):
     hist_tr, hist_va = [], []
     shuffle = np.random.default_rng([seed, 13])
     gflat = grad[0]
+    # Point-major rows, so that one `take` per epoch lays out every minibatch of
+    # the epoch contiguously, in the order _SNGradient reads it.
+    X_rows = np.ascontiguousarray(X_tr.transpose(1, 0, 2)).reshape(-1, D + 1)
+    U_rows = np.ascontiguousarray(U_tr.transpose(1, 0, 2)).reshape(-1, J)
+    x_off = (np.arange(L + 1) * n_windows)[None, :, None]
+    u_off = (np.arange(L) * n_windows)[None, :, None]
     for epoch in range(config.max_epochs):
-        order = shuffle.permutation(n_windows)[:n_steps * batch]
-        Xe, Ue = _point_major(X_tr[order].reshape(n_steps, batch, L + 1, D + 1),
-                              U_tr[order].reshape(n_steps, batch, L, J))
+        order = shuffle.permutation(n_windows)[:n_steps * batch].reshape(n_steps, 1, batch)
+        Xe = np.take(X_rows, (order + x_off).reshape(-1), axis=0).reshape(n_steps, (L + 1) * batch, D + 1)
+        Ue = np.take(U_rows, (order + u_off).reshape(-1), axis=0).reshape(n_steps, L, batch, J)
         Xet = torch.from_numpy(Xe)
         train_loss = 0.0
         for step in range(n_steps):
             loss = f_tr(Xe[step], Ue[step], Xet[step])
             # A step whose loss or gradient is not finite is skipped, as in BatchedAdam's mask.
-            if np.isfinite(loss + gflat.sum()):
+            if math.isfinite(loss + np.add.reduce(gflat)):
                 opt.step(grad)
             train_loss += loss
         val = f_va(X_va[0], U_va[0], X_va_t, grad=False)

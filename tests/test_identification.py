@@ -4,11 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from koopman_place.identification import (AutoencoderConfig, _losses, _segments, _sequence_losses,
-                                          _windows, fit_koopman_autoencoder)
+from koopman_place.identification import (AutoencoderConfig, _FlatAdam, _losses, _point_major, _segments,
+                                          _sequence_losses, _SNGradient, _theta_layout, _to_theta,
+                                          _window_arrays, _windows, fit_koopman_autoencoder)
 from koopman_place.nn import mlp_init
+from koopman_place.optim import BatchedAdam
 
-SOLVERS = ["segments", "bfgs", "adam"]
+SOLVERS = ["segments", "bfgs", "adam", "adam-autograd"]
 SMALL = dict(max_epochs=6, max_steps=12, batch_segments=4, segment_windows=5, batch_size=16)
 
 
@@ -87,7 +89,7 @@ def test_segments_hold_every_window(b):
 def test_fit_recovers_a_koopman_linear_system(solver):
     Y, U, A = _koopman_linear_data()
     budget = {"segments": dict(max_epochs=1500, max_steps=1500), "bfgs": dict(max_epochs=150),
-              "adam": dict(max_epochs=150, lr=1e-2)}[solver]
+              "adam": dict(max_epochs=150, lr=1e-2), "adam-autograd": dict(max_epochs=150, lr=1e-2)}[solver]
     cfg = AutoencoderConfig(solver=solver, patience=10_000, tol=0.0, **budget)
     fit = fit_koopman_autoencoder(Y, U, seeds=[0], config=cfg)
     h = fit.history["validation_loss"][0]
@@ -162,3 +164,77 @@ def test_config_resolves_the_solver_step_size():
     assert AutoencoderConfig(weights=[1, 2, 3]).weights == (1.0, 2.0, 3.0)
     with pytest.raises(TypeError, match="config"):
         fit_koopman_autoencoder(np.zeros((3, 10, 2)), np.zeros((3, 9, 1)), [0], config={"K": 2})
+
+
+def _model_params(D, K, J, H, seed):
+    psi = mlp_init((D, H, K), [seed])
+    dec = mlp_init((K, H, D), [seed + 1])
+    g = torch.Generator().manual_seed(seed)
+    A = (0.5 * torch.randn(1, K, K, generator=g, dtype=torch.float64)).requires_grad_(True)
+    B = torch.randn(1, K, J, generator=g, dtype=torch.float64).requires_grad_(True)
+    return [t for layer in psi + dec for t in layer] + [A, B]
+
+
+@pytest.mark.parametrize("D, K, J, H, L, weights", [
+    (2, 2, 1, 8, 4, (1.0, 1.0, 1.0)), (3, 2, 2, 5, 3, (0.3, 2.0, 0.7)), (2, 3, 1, 8, 1, (1.0, 0.0, 0.0)),
+    (1, 2, 1, 4, 2, (0.0, 1.0, 0.0)), (2, 2, 1, 8, 4, (0.0, 0.0, 1.0)),
+])
+def test_hand_written_loss_and_gradient_equal_autograd(D, K, J, H, L, weights):
+    rng = np.random.default_rng(D + 10 * K + 100 * L)
+    Y, U = rng.standard_normal((3, 12, D)), rng.uniform(-1, 1, (3, 11, J))
+    params = _model_params(D, K, J, H, seed=L)
+    psi, dec = [tuple(params[0:2]), tuple(params[2:4])], [tuple(params[4:6]), tuple(params[6:8])]
+    yw, uw = _windows(torch.from_numpy(Y[None]), torch.from_numpy(U[None]), L)
+    ref = _losses(psi, dec, params[8], params[9], yw, uw, weights)
+    ref.sum().backward()
+    ref_grad = _to_theta([p.grad for p in params], D, K, J, H)
+    theta = _to_theta(params, D, K, J, H)
+    grad = np.full_like(theta, np.nan)
+    X, Uw = _window_arrays(Y, U, L)
+    X, Uw = _point_major(X[None], Uw[None])
+    f = _SNGradient(yw.shape[1], D, K, J, H, L, weights, theta, grad)
+    loss = f(X[0], Uw[0], torch.from_numpy(X[0]))
+    np.testing.assert_allclose(loss, ref.item(), rtol=1e-12)
+    np.testing.assert_allclose(grad, ref_grad, rtol=0, atol=1e-12 * np.abs(ref_grad).max())
+    # The forward-only instance (the held-out loss) gives the same number.
+    f_val = _SNGradient(yw.shape[1], D, K, J, H, L, weights, theta)
+    assert f_val(X[0], Uw[0], torch.from_numpy(X[0]), grad=False) == loss
+
+
+def test_flat_adam_equals_batched_adam_to_the_bit():
+    rng = np.random.default_rng(4)
+    p = torch.from_numpy(rng.standard_normal((1, 7))).requires_grad_(True)
+    ref = BatchedAdam([p], lr=1e-2)
+    theta = p.detach().numpy().copy()
+    ours = _FlatAdam(theta, 1e-2)
+    for _ in range(50):
+        g = rng.standard_normal((1, 7))
+        p.grad = torch.from_numpy(g.copy())
+        ref.step(torch.ones(1, dtype=torch.bool))
+        ours.step(g)
+    assert np.array_equal(theta, p.detach().numpy())
+
+
+def test_adam_equals_the_autograd_adam_on_a_short_fit():
+    import systems
+    Y, U = systems.vanderpol().random_control_data(20, 60, seed=1)
+    fits = [fit_koopman_autoencoder(Y, U, [2, 5], AutoencoderConfig(solver=s, max_epochs=4, batch_size=64))
+            for s in ("adam", "adam-autograd")]
+    new, old = fits
+    for a, b in zip(new.psi_layers + new.decoder_layers + [(new.A, new.B)],
+                    old.psi_layers + old.decoder_layers + [(old.A, old.B)]):
+        for x, y in zip(a, b):
+            np.testing.assert_allclose(x.numpy(), y.numpy(), rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(new.best_epoch, old.best_epoch)
+    for key in ("train_loss", "validation_loss"):
+        np.testing.assert_allclose(new.history[key], old.history[key], rtol=1e-10)
+    np.testing.assert_allclose(new.validation_loss, old.validation_loss, rtol=1e-10)
+
+
+def test_adam_keeps_the_layout_of_the_parameters():
+    # The blocks of the flat vector hold every parameter once, the dummy column of [A | 0 | B] aside.
+    D, K, J, H = 3, 2, 2, 5
+    params = _model_params(D, K, J, H, seed=0)
+    n = sum(r * c for r, c in _theta_layout(D, K, J, H))
+    assert n == sum(p[0].numel() for p in params) + K
+    assert np.count_nonzero(_to_theta(params, D, K, J, H)) == n - K
