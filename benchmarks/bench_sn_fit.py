@@ -1,9 +1,22 @@
-"""The SN (Koopman autoencoder) fit: a candidate solver against the default minibatch Adam.
+"""The SN (Koopman autoencoder) fit: speed of the default solver, and candidate solvers.
 
-For each (system, seed) it fits one autoencoder (P = 1, the settings of
-``design_pole_placement`` at its defaults) with ``AutoencoderConfig(solver="adam")``
-(the default, "old") and with a candidate ("new", by default
-``solver="segments"``), on the same data
+``--speed`` (the default) times the default ``solver="adam"`` (minibatch Adam
+with the hand-written gradient, "new") against ``solver="adam-autograd"``
+(the same algorithm through torch autograd, "old"), measured in the same run,
+at the settings of ``design_pole_placement`` at its defaults, on
+``identification_data(vanderpol, seeds, 100, 200)``:
+
+- one fit (P = 1, seed 0), the full fit for both: wall and CPU time and their
+  ratio, the held-out loss and best epoch of each, and the largest difference
+  of their fitted parameters (rounding only: the same algorithm);
+- P = 10 fits batched (seeds 0..9), capped at ``--batched-epochs`` epochs for
+  both (the old batched fit takes minutes in full): time and ratio;
+- the wall time of one ``koopman_place.identify_sn(vanderpol, [0], 2, DesignOptions())``.
+
+``--quality`` compares a candidate solver with the default on the SN
+controller's evaluation error instead. For each (system, seed) it fits one
+autoencoder (P = 1) with ``--old`` (default ``solver="adam"``) and with
+``--new`` (by default ``solver="segments"``), on the same data
 ``plant.random_control_data(100, 200, seed)``, and reports
 
 - the fit times (wall and CPU) and their ratio old / new, measured in the
@@ -15,12 +28,13 @@ For each (system, seed) it fits one autoencoder (P = 1, the settings of
 Run from the repository root, e.g.::
 
     python benchmarks/bench_sn_fit.py
-    python benchmarks/bench_sn_fit.py --systems vanderpol duffing --seeds 0 1 --targets 1.0,0.2
-    python benchmarks/bench_sn_fit.py --new "solver='bfgs',max_epochs=500"
+    python benchmarks/bench_sn_fit.py --speed --batched-epochs 5
+    python benchmarks/bench_sn_fit.py --quality --systems vanderpol duffing --seeds 0 1 --targets 1.0,0.2
+    python benchmarks/bench_sn_fit.py --quality --new "solver='bfgs',max_epochs=500"
 
 ``--new`` and ``--old`` take ``field=value`` pairs of :class:`AutoencoderConfig`
 (values as Python literals). ``--cache DIR`` keeps the old fits on disk
-between runs (the old fit takes tens of seconds per seed).
+between runs.
 """
 
 import argparse
@@ -30,14 +44,18 @@ import pickle
 import sys
 import time
 
-import numpy as np
-import torch
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import systems  # noqa: E402
-from koopman_place.design import DesignOptions, design_many  # noqa: E402
-from koopman_place.identification import AutoencoderConfig, fit_koopman_autoencoder  # noqa: E402
+import koopman_place  # noqa: E402
+from koopman_place import DesignOptions, design_many  # noqa: E402
+from koopman_place.identification import (AutoencoderConfig, fit_koopman_autoencoder,  # noqa: E402
+                                          identification_data)
 
 TARGETS = [(1.0, 0.2), (0.96, 0.2)]
 
@@ -61,8 +79,47 @@ def _poles(radius, angle):
 
 def _fit(Y, U, seed, config):
     t0, c0 = time.perf_counter(), time.process_time()
-    fit = fit_koopman_autoencoder(Y, U, [seed], config)
+    fit = fit_koopman_autoencoder(Y, U, np.atleast_1d(seed), config)
     return fit, time.perf_counter() - t0, time.process_time() - c0
+
+
+def _max_difference(a, b):
+    tensors = lambda f: [t for layer in f.psi_layers + f.decoder_layers for t in layer] + [f.A, f.B]  # noqa: E731
+    return max(float((x - y).abs().max()) for x, y in zip(tensors(a), tensors(b)))
+
+
+def speed(batched_epochs):
+    """The default solver against its autograd reference: one fit, ten fits batched, identify_sn."""
+    plant = systems.vanderpol()
+    opts = DesignOptions()
+    print("one fit (vanderpol, seed 0, P = 1, defaults), old = solver='adam-autograd', new = solver='adam'")
+    Y, U = identification_data(plant, [0], opts.n_sequences, opts.T)
+    new, w_new, c_new = _fit(Y, U, 0, _config(2, solver="adam"))
+    old, w_old, c_old = _fit(Y, U, 0, _config(2, solver="adam-autograd"))
+    steps = old.history["train_loss"].shape[1]
+    print(f"  {'':4s} {'wall s':>8s} {'cpu s':>8s} {'held-out loss':>15s} {'best epoch':>10s} {'epochs':>6s}")
+    for name, f, w, c in (("old", old, w_old, c_old), ("new", new, w_new, c_new)):
+        print(f"  {name:4s} {w:8.2f} {c:8.2f} {f.validation_loss[0]:15.10f} {f.best_epoch[0]:10d} "
+              f"{f.history['train_loss'].shape[1]:6d}")
+    print(f"  ratio old/new: wall {w_old / w_new:.1f}, cpu {c_old / c_new:.1f}; new per epoch "
+          f"{1e3 * c_new / steps:.1f} ms cpu; largest parameter difference {_max_difference(old, new):.2e}; "
+          f"held-out loss difference {abs(old.validation_loss[0] - new.validation_loss[0]):.2e}")
+
+    seeds = list(range(10))
+    print(f"P = 10 batched (seeds 0..9), {batched_epochs} epochs each")
+    Y, U = identification_data(plant, seeds, opts.n_sequences, opts.T)
+    cap = dict(max_epochs=batched_epochs)
+    new, w_new, c_new = _fit(Y, U, seeds, _config(2, solver="adam", **cap))
+    old, w_old, c_old = _fit(Y, U, seeds, _config(2, solver="adam-autograd", **cap))
+    print(f"  old: wall {w_old:.2f} s, cpu {c_old:.2f} s; new: wall {w_new:.2f} s, cpu {c_new:.2f} s; "
+          f"ratio wall {w_old / w_new:.1f}, cpu {c_old / c_new:.1f}; largest parameter difference "
+          f"{_max_difference(old, new):.2e}; largest held-out loss difference "
+          f"{np.abs(old.validation_loss - new.validation_loss).max():.2e}")
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    koopman_place.identify_sn(plant, [0], 2, DesignOptions())
+    print(f"identify_sn(vanderpol, [0], 2, DesignOptions()): wall {time.perf_counter() - t0:.2f} s, "
+          f"cpu {time.process_time() - c0:.2f} s")
 
 
 def _parse_overrides(text):
@@ -78,6 +135,10 @@ def _parse_overrides(text):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--speed", action="store_true", help="time solver='adam' against 'adam-autograd' (default)")
+    mode.add_argument("--quality", action="store_true", help="compare --new with --old on the control error")
+    parser.add_argument("--batched-epochs", type=int, default=10, help="epochs of the P = 10 timing (--speed)")
     parser.add_argument("--systems", nargs="+",
                         default=["vanderpol", "fitzhugh_nagumo", "duffing", "rossler"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
@@ -89,6 +150,9 @@ def main(argv=None):
     parser.add_argument("--n-runs", type=int, default=50)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    if not args.quality:
+        speed(args.batched_epochs)
+        return
     targets = [tuple(float(x) for x in t.split(",")) for t in args.targets]
     new_over, old_over = _parse_overrides(args.new), _parse_overrides(args.old)
 

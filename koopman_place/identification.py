@@ -98,11 +98,13 @@ class AutoencoderConfig:
         ``"adam"`` (default): Adam on minibatches of `batch_size` random
         windows at a constant `lr`, with the loss gradient written out by
         hand (numpy, float64). ``"adam-autograd"``: the same algorithm with
-        the gradient from torch autograd (the reference; the two agree to
-        rounding and "adam" is about ten times faster). ``"segments"``: Adam on minibatches of
+        the gradient from torch autograd (the reference: the two agree to
+        rounding, and "adam" is about ten times faster for one fit).
+        ``"segments"``: Adam on minibatches of
         `batch_segments` segments of `segment_windows` consecutive windows,
         with the fused loss and a step size decaying (cosine) from `lr` to 0
-        over `max_steps` steps; about 12 times faster at the defaults, but
+        over `max_steps` steps; about 12 times faster than
+        ``"adam-autograd"`` at the defaults, but
         its held-out loss is 1.5 to 3 times higher. ``"bfgs"``: full-batch
         BFGS, one iteration per epoch, each fit with its own inverse-Hessian
         estimate and line search; it needs about 500 iterations to match
@@ -227,7 +229,9 @@ class AutoencoderFit:
     best_epoch : numpy.ndarray, shape (P,)
     validation_loss : numpy.ndarray, shape (P,)
     history : dict of numpy.ndarray
-        ``train_loss`` and ``validation_loss``, shape (P, epochs).
+        ``train_loss`` and ``validation_loss``, shape (P, epochs), epochs
+        the longest fit's; NaN after a fit has stopped (solvers ``"adam"``,
+        ``"segments"``, ``"bfgs"``).
     """
 
     psi_layers: list
@@ -488,6 +492,7 @@ class _SNGradient:
         self.lat_a, self.lat_b = self.Z[L1:, :, :K], self.Z[:L, :, :K]
         self.Out = np.zeros((n * M, D))
         self.E3 = self.Out.reshape(n, M, D)
+        self.E_rec, self.E_pred = self.E3[:L1], self.E3[L1:]
         self.dOut = np.zeros((n * M, D))
         self.dOut3 = self.dOut.reshape(n, M, D)
         self.Elat = np.zeros((L, M, K))
@@ -551,9 +556,8 @@ class _SNGradient:
         t.Q1.clamp_min_(0.0)
         mm(t.Q1, t.V2aT, out=t.Out)
         X3 = X.reshape(L1, self.M, D + 1)
-        E3 = self.E3
-        np.subtract(E3[:L1], X3[..., :D], out=E3[:L1])
-        np.subtract(E3[L1:], X3[:L1 - 1, :, :D], out=E3[L1:])
+        np.subtract(self.E_rec, X3[..., :D], out=self.E_rec)
+        np.subtract(self.E_pred, X3[:L1 - 1, :, :D], out=self.E_pred)
         torch.mul(t.E3, t.cw, out=t.dOut3)
         np.subtract(self.lat_a, self.lat_b, out=self.Elat)
         np.multiply(self.Elat, self.clat, out=self.dlat)
@@ -582,7 +586,7 @@ class _SNGradient:
 
 
 # grad_input = grad where the ReLU output is > 0, else 0: the mask and the product in one call.
-_relu_backward = torch.ops.aten.threshold_backward.grad_input
+_relu_backward = torch.ops.aten.threshold_backward.grad_input._op
 
 
 def _torch_view(a):
@@ -598,24 +602,31 @@ class _FlatAdam:
     """:class:`BatchedAdam` for one fit on a flat numpy vector, updated in place.
 
     The same formula in the same order of operations, so given the same
-    gradients it gives the same parameters to the last bit.
+    gradients it gives the same parameters to the last bit. The bias
+    corrections of the first `n_table` steps are formed at once, as
+    BatchedAdam forms them (numpy array power: Python's float power can
+    differ from it in the last bit).
     """
 
-    def __init__(self, theta, lr, betas=(0.9, 0.999), eps=1e-8):
+    def __init__(self, theta, lr, betas=(0.9, 0.999), eps=1e-8, n_table=0):
         self.theta, self.lr, (self.beta1, self.beta2), self.eps = theta, lr, betas, eps
         self.m = np.zeros_like(theta)
         self.v = np.zeros_like(theta)
         self.tmp = np.zeros_like(theta)
         self.den = np.zeros_like(theta)
         self.steps = 0
+        self._c1, self._c2 = self._corrections(np.arange(1, n_table + 1, dtype=float))
+
+    def _corrections(self, s):
+        s = s[:, None]
+        return (self.lr / (1 - self.beta1 ** s))[:, 0].tolist(), np.sqrt(1 - self.beta2 ** s)[:, 0].tolist()
 
     def step(self, g):
         self.steps += 1
-        # The bias corrections as BatchedAdam forms them, on a one-element array:
-        # numpy's array power and Python's float power differ in the last bit.
-        s = np.full((1, 1), float(self.steps))
-        c1 = float((self.lr / (1 - self.beta1 ** s))[0, 0])
-        c2 = float(np.sqrt(1 - self.beta2 ** s)[0, 0])
+        if self.steps <= len(self._c1):
+            c1, c2 = self._c1[self.steps - 1], self._c2[self.steps - 1]
+        else:
+            (c1,), (c2,) = self._corrections(np.array([float(self.steps)]))
         m, v, tmp, den = self.m, self.v, self.tmp, self.den
         m *= self.beta1
         np.multiply(g, 1 - self.beta1, out=tmp)
@@ -680,7 +691,7 @@ def _fit_one_adam(theta, Ytr, Utr, Yva, Uva, seed, config, D, K, J, H):
     n_steps = max(1, n_windows // batch)
     f_tr = _SNGradient(batch, D, K, J, H, L, config.weights, theta, grad)
     f_va = _SNGradient(X_va.shape[1] // (L + 1), D, K, J, H, L, config.weights, theta)
-    opt = _FlatAdam(theta, config.resolved_lr)
+    opt = _FlatAdam(theta, config.resolved_lr, n_table=config.max_epochs * n_steps)
     best, best_val, best_epoch = theta[0].copy(), np.inf, 0
     hist_tr, hist_va = [], []
     shuffle = np.random.default_rng([seed, 13])
@@ -695,10 +706,9 @@ def _fit_one_adam(theta, Ytr, Utr, Yva, Uva, seed, config, D, K, J, H):
         order = shuffle.permutation(n_windows)[:n_steps * batch].reshape(n_steps, 1, batch)
         Xe = np.take(X_rows, (order + x_off).reshape(-1), axis=0).reshape(n_steps, (L + 1) * batch, D + 1)
         Ue = np.take(U_rows, (order + u_off).reshape(-1), axis=0).reshape(n_steps, L, batch, J)
-        Xet = torch.from_numpy(Xe)
         train_loss = 0.0
-        for step in range(n_steps):
-            loss = f_tr(Xe[step], Ue[step], Xet[step])
+        for x, u, xt in zip(Xe, Ue, torch.from_numpy(Xe).unbind(0)):
+            loss = f_tr(x, u, xt)
             # A step whose loss or gradient is not finite is skipped, as in BatchedAdam's mask.
             if math.isfinite(loss + np.add.reduce(gflat)):
                 opt.step(grad)

@@ -206,8 +206,8 @@ def test_flat_adam_equals_batched_adam_to_the_bit():
     p = torch.from_numpy(rng.standard_normal((1, 7))).requires_grad_(True)
     ref = BatchedAdam([p], lr=1e-2)
     theta = p.detach().numpy().copy()
-    ours = _FlatAdam(theta, 1e-2)
-    for _ in range(50):
+    ours = _FlatAdam(theta, 1e-2, n_table=2000)
+    for _ in range(2500):
         g = rng.standard_normal((1, 7))
         p.grad = torch.from_numpy(g.copy())
         ref.step(torch.ones(1, dtype=torch.bool))
