@@ -392,7 +392,8 @@ def _theta_layout(D, K, J, H):
 
     Every affine map carries its bias as a last column (``[W | b]``), so one
     matrix product gives both; the latent model is ``[A | 0 | B]`` acting on
-    ``[g, 1, u]``, whose zero column keeps a zero gradient (Adam leaves it at 0).
+    ``[g, 1, u]``: its middle column meets the constant of the decoder input,
+    and its gradient is set to zero, so Adam keeps it at zero.
     """
     return [(H, D + 1), (K, H + 1), (H, K + 1), (D, H + 1), (K, K + 1 + J)]
 
@@ -455,10 +456,10 @@ def _point_major(X, Uw):
 class _SNGradient:
     """The SN loss of :func:`_losses` and its gradient on `M` windows, written out by hand.
 
-    One fit, float64 numpy, every buffer preallocated: a minibatch step is a
-    fixed sequence of about forty numpy calls on arrays of a few thousand
-    numbers, against some three hundred torch operations forward and
-    backward through autograd. The parameters are read from, and the
+    One fit, float64, every buffer preallocated: a minibatch step is a fixed
+    sequence of about forty numpy and torch calls on the same memory, on
+    arrays of a few thousand numbers, without the graph bookkeeping of
+    autograd, which dominates at these sizes. The parameters are read from, and the
     gradient written to, views of the flat vectors `theta` and `grad`
     (layout :func:`_theta_layout`), so Adam updates them in place.
 
