@@ -51,8 +51,8 @@ import torch  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-import systems  # noqa: E402
 import koopman_place  # noqa: E402
+import systems  # noqa: E402
 from koopman_place import DesignOptions, design_many  # noqa: E402
 from koopman_place.identification import (AutoencoderConfig, fit_koopman_autoencoder,  # noqa: E402
                                           identification_data)
@@ -108,7 +108,7 @@ def speed(batched_epochs):
     seeds = list(range(10))
     print(f"P = 10 batched (seeds 0..9), {batched_epochs} epochs each")
     Y, U = identification_data(plant, seeds, opts.n_sequences, opts.T)
-    cap = dict(max_epochs=batched_epochs)
+    cap = {"max_epochs": batched_epochs}
     new, w_new, c_new = _fit(Y, U, seeds, _config(2, solver="adam", **cap))
     old, w_old, c_old = _fit(Y, U, seeds, _config(2, solver="adam-autograd", **cap))
     print(f"  old: wall {w_old:.2f} s, cpu {c_old:.2f} s; new: wall {w_new:.2f} s, cpu {c_new:.2f} s; "

@@ -657,7 +657,6 @@ def _train_adam(params, n_psi, data, seeds, config):
         raise ValueError("solver='adam' supports one hidden layer in encoder and decoder; "
                          "use solver='adam-autograd'")
     P = len(seeds)
-    L = config.horizon
     H, D = params[0].shape[1:]
     K, J = params[9].shape[1:]
     Ytr, Utr = (t.numpy() for t in data["train"])
