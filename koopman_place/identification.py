@@ -599,6 +599,77 @@ def _torch_view(a):
     return torch.as_strided(torch.from_numpy(base), a.shape, [s // a.itemsize for s in a.strides], offset)
 
 
+class _SNSequenceLoss:
+    """The SN loss of all windows of whole sequences (the held-out loss), by hand.
+
+    Equal to :func:`_losses` on every window of the sequences (as
+    :func:`_sequence_losses`): each sample is encoded and reconstructed once,
+    its reconstruction error weighted by the number of windows holding it,
+    so it costs about half of :class:`_SNGradient` on the windows.
+    """
+
+    def __init__(self, Y, U, L, weights, theta, D, K, J, H):
+        N, T, _ = Y.shape
+        W = T - L
+        views = _theta_views(theta[0], D, K, J, H)
+        self.W1aT, self.W2aT, self.V1aT, self.V2aT = [v.T for v in views[:4]]
+        self.AT, self.BT = views[4][:, :K].T, views[4][:, K + 1:].T
+        self.N, self.T, self.W, self.L, self.K = N, T, W, L, K
+        self.Y, self.U = Y, U
+        self.Ya = np.ones((N * T, D + 1))
+        self.Ya[:, :D] = Y.reshape(N * T, D)
+        self.H1 = np.ones((N * T, H + 1))
+        self.Zr = np.ones((N * T, K + 1))
+        self.G3 = self.Zr.reshape(N, T, K + 1)[..., :K]
+        self.Q1r = np.ones((N * T, H + 1))
+        self.R = np.zeros((N * T, D))
+        self.Zp = np.ones((L, N, W, K + 1))
+        self.Q1p = np.ones((L * N * W, H + 1))
+        self.Rp = np.zeros((L * N * W, D))
+        self.Yp = np.ascontiguousarray(np.stack([Y[:, l + 1:l + 1 + W] for l in range(L)]))
+        t = np.arange(T)
+        count = np.minimum(t, W - 1) - np.maximum(0, t - L) + 1
+        w0, w1, w2 = weights
+        self.c_rec = np.repeat((w0 * count / (N * W * (L + 1) * D))[None, :], N, 0).reshape(N * T, 1)
+        self.c_lat, self.c_pred = w1 / (N * W * L * K), w2 / (N * W * L * D)
+
+        self.G0 = np.zeros((N, W, K))
+        self.Zp2 = [z.reshape(N * W, K + 1)[:, :K] for z in self.Zp]
+        tv = _torch_view
+        self.t = types.SimpleNamespace(**{name: tv(getattr(self, name)) for name in (
+            "Ya", "W1aT", "W2aT", "V1aT", "V2aT", "H1", "Zr", "Q1r", "R", "Q1p", "Rp")})
+        self.t.H1h, self.t.Zrk, self.t.Q1rh = tv(self.H1[:, :H]), tv(self.Zr[:, :K]), tv(self.Q1r[:, :H])
+        self.t.Zpf, self.t.Q1ph = tv(self.Zp.reshape(-1, K + 1)), tv(self.Q1p[:, :H])
+
+    def __call__(self):
+        mm, t, K, W = torch.mm, self.t, self.K, self.W
+        mm(t.Ya, t.W1aT, out=t.H1h)
+        t.H1.clamp_min_(0.0)
+        mm(t.H1, t.W2aT, out=t.Zrk)
+        mm(t.Zr, t.V1aT, out=t.Q1rh)
+        t.Q1r.clamp_min_(0.0)
+        mm(t.Q1r, t.V2aT, out=t.R)
+        self.R -= self.Ya[:, :-1]
+        loss = float(np.vdot(self.R, self.R * self.c_rec))
+        Bu = np.matmul(self.U, self.BT)
+        lat = 0.0
+        np.copyto(self.G0, self.G3[:, :W])
+        prev = self.G0.reshape(-1, K)
+        for l in range(self.L):
+            gh = self.Zp2[l]
+            np.matmul(prev, self.AT, out=gh)
+            gh3 = self.Zp[l, ..., :K]
+            gh3 += Bu[:, l:l + W]
+            e = gh3 - self.G3[:, l + 1:l + 1 + W]
+            lat += float(np.vdot(e, e))
+            prev = gh
+        mm(t.Zpf, t.V1aT, out=t.Q1ph)
+        t.Q1p.clamp_min_(0.0)
+        mm(t.Q1p, t.V2aT, out=t.Rp)
+        e = self.Rp.reshape(self.Yp.shape) - self.Yp
+        return loss + self.c_lat * lat + self.c_pred * float(np.vdot(e, e))
+
+
 class _FlatAdam:
     """:class:`BatchedAdam` for one fit on a flat numpy vector, updated in place.
 
@@ -683,14 +754,11 @@ def _fit_one_adam(theta, Ytr, Utr, Yva, Uva, seed, config, D, K, J, H):
     theta = theta.copy()
     grad = np.zeros_like(theta)
     X_tr, U_tr = _window_arrays(Ytr, Utr, L)
-    X_va, U_va = _window_arrays(Yva, Uva, L)
-    X_va, U_va = _point_major(X_va[None], U_va[None])
-    X_va_t = torch.from_numpy(X_va[0])
     n_windows = X_tr.shape[0]
     batch = min(config.batch_size, n_windows)
     n_steps = max(1, n_windows // batch)
     f_tr = _SNGradient(batch, D, K, J, H, L, config.weights, theta, grad)
-    f_va = _SNGradient(X_va.shape[1] // (L + 1), D, K, J, H, L, config.weights, theta)
+    f_va = _SNSequenceLoss(Yva, Uva, L, config.weights, theta, D, K, J, H)
     opt = _FlatAdam(theta, config.resolved_lr, n_table=config.max_epochs * n_steps)
     best, best_val, best_epoch = theta[0].copy(), np.inf, 0
     hist_tr, hist_va = [], []
@@ -713,7 +781,7 @@ def _fit_one_adam(theta, Ytr, Utr, Yva, Uva, seed, config, D, K, J, H):
             if math.isfinite(loss + np.add.reduce(gflat)):
                 opt.step(grad)
             train_loss += loss
-        val = f_va(X_va[0], U_va[0], X_va_t, grad=False)
+        val = f_va()
         hist_tr.append(train_loss / n_steps)
         hist_va.append(val)
         if val < best_val:

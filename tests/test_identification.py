@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from koopman_place.identification import (AutoencoderConfig, _FlatAdam, _losses, _point_major, _segments,
-                                          _sequence_losses, _SNGradient, _theta_layout, _to_theta,
-                                          _window_arrays, _windows, fit_koopman_autoencoder)
+                                          _sequence_losses, _SNGradient, _SNSequenceLoss, _theta_layout,
+                                          _to_theta, _window_arrays, _windows, fit_koopman_autoencoder)
 from koopman_place.nn import mlp_init
 from koopman_place.optim import BatchedAdam
 
@@ -196,9 +196,10 @@ def test_hand_written_loss_and_gradient_equal_autograd(D, K, J, H, L, weights):
     loss = f(X[0], Uw[0], torch.from_numpy(X[0]))
     np.testing.assert_allclose(loss, ref.item(), rtol=1e-12)
     np.testing.assert_allclose(grad, ref_grad, rtol=0, atol=1e-12 * np.abs(ref_grad).max())
-    # The forward-only instance (the held-out loss) gives the same number.
+    # The forward-only instance and the held-out loss of whole sequences give the same number.
     f_val = _SNGradient(yw.shape[1], D, K, J, H, L, weights, theta)
     assert f_val(X[0], Uw[0], torch.from_numpy(X[0]), grad=False) == loss
+    np.testing.assert_allclose(_SNSequenceLoss(Y, U, L, weights, theta, D, K, J, H)(), ref.item(), rtol=1e-12)
 
 
 def test_flat_adam_equals_batched_adam_to_the_bit():
