@@ -10,7 +10,8 @@ import systems
 from koopman_place import (design_many, design_pole_placement, fit_koopman_autoencoder,
                            fit_linear_model, load_controller)
 from koopman_place.engine import _errors, closed_loop_runs, policy_gradient_loss, run_rngs
-from koopman_place.identification import AutoencoderConfig, _losses, _windows
+from koopman_place._sn_solvers import _losses, _windows
+from koopman_place.identification import AutoencoderConfig
 
 LAM = 0.96 * np.exp(0.2j)
 POLES = [LAM, np.conj(LAM)]

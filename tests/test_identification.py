@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from koopman_place.identification import (AutoencoderConfig, _FlatAdam, _losses, _point_major, _segments,
-                                          _sequence_losses, _SNGradient, _SNSequenceLoss, _theta_layout,
-                                          _to_theta, _window_arrays, _windows, fit_koopman_autoencoder)
+from koopman_place._sn_solvers import (_FlatAdam, _losses, _point_major, _segments,
+                                      _sequence_losses, _SNGradient, _SNSequenceLoss,
+                                      _theta_layout, _to_theta, _window_arrays, _windows)
+from koopman_place.identification import AutoencoderConfig, fit_koopman_autoencoder
 from koopman_place.nn import mlp_init
 from koopman_place.optim import BatchedAdam
 
