@@ -1,5 +1,5 @@
-"""Two coupled Van der Pol oscillators, two inputs: place four poles at 0.96 e^{+-0.2i}, 0.9 e^{+-0.1i}.
-====================================================================================================
+"""Two coupled Van der Pol oscillators, two inputs: poles 0.96 e^{+-0.2i}, 0.9 e^{+-0.1i}.
+=======================================================================================
 
 The same MATLAB-style session on a plant with two actuators (one on each
 oscillator's velocity). With several inputs a gain placing the poles is not
