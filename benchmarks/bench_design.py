@@ -94,17 +94,19 @@ def main():
     for method in args.method:
         ctrl, t = _timed(kp.design_pole_placement, plant, POLES, method=method, seed=args.seed)
         info = ctrl.info
-        n = max(int(info.get("stop_epoch") or 0), 1)
+        n = max(int(info.get("epochs_trained") or info.get("stop_epoch") or 0), 1)
         t_init = info.get("init_wall_time")
         line(f"design_pole_placement(method={method!r}), defaults", t, 10)
         if t_init is not None:
             line(f"  of which: start (data, SN fit, candidates, selection)", t_init)
-            line(f"  of which: training, {n} epochs", t - t_init)
+            line(f"  of which: training, {n} epochs ({info.get('restarts', 0)} restart(s))",
+                 t - t_init)
             per = (t - t_init) / n
             print(f"  {'time per training epoch (incl. validation)':<56} {per * 1e3:8.3f} ms = "
                   f"{per / ref:8.5f} reference epochs   (target <= 2 ms for REINFORCE)")
         err = ctrl.evaluate(n_runs=50, seed=10_000 + args.seed)
-        print(f"  start {info.get('init')!r}, stop {info.get('stop_reason')!r} at {n}, "
+        print(f"  start {info.get('init')!r}, stop {info.get('stop_reason')!r} at "
+              f"{info.get('stop_epoch')}, "
               f"best at {info.get('best_epoch')}; evaluation error (50 runs, seed "
               f"{10_000 + args.seed}): {err:.4f}")
 

@@ -142,6 +142,7 @@ def design_koopman(plant, jobs, options, *, cache):
     final = policy
     member = list(range(len(jobs)))
     restarts = [0] * len(jobs)
+    epochs_trained = [r.stop_epoch for r in results]
     for _ in range(options.restarts):
         stuck = [j for j, r in enumerate(results) if r.best_epoch == 0
                  and len(report[j]["ranking"]) > restarts[j] + 1]
@@ -158,6 +159,7 @@ def design_koopman(plant, jobs, options, *, cache):
         merged = final.select(list(range(final.n_policies)))
         for i, j in enumerate(stuck):
             restarts[j] += 1
+            epochs_trained[j] += retry_results[i].stop_epoch
             if retry_results[i].best_validation_error < results[j].best_validation_error:
                 results[j] = retry_results[i]
                 report[j]["chosen"] = report[j]["ranking"][restarts[j]]
@@ -175,7 +177,7 @@ def design_koopman(plant, jobs, options, *, cache):
                 "stop_reason": res.stop_reason, "best_epoch": res.best_epoch,
                 "n_skipped": res.n_skipped, "best_validation_error": res.best_validation_error,
                 "init": report[j]["chosen"], "init_validation": report[j]["validation"],
-                "restarts": restarts[j]}
+                "restarts": restarts[j], "epochs_trained": epochs_trained[j]}
         if fit is not None:
             info["sn_best_epoch"] = int(fit.best_epoch[0])
         if res.best_epoch == 0 and res.stop_reason != "interrupted":
