@@ -98,7 +98,7 @@ def main():
         t_init = info.get("init_wall_time")
         line(f"design_pole_placement(method={method!r}), defaults", t, 10)
         if t_init is not None:
-            line(f"  of which: start (data, SN fit, candidates, selection)", t_init)
+            line("  of which: start (data, SN fit, candidates, selection)", t_init)
             line(f"  of which: training, {n} epochs ({info.get('restarts', 0)} restart(s))",
                  t - t_init)
             per = (t - t_init) / n
