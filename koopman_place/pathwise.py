@@ -283,6 +283,7 @@ class ClosedLoopFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, theta, sim, x0, T, policy_index, ey):
+        """Compiled closed-loop runs for policy parameters `theta`; returns ``Y``, ``U`` tensors."""
         th = np.ascontiguousarray(theta.detach().cpu().numpy(), dtype=np.float64)
         Y, U, X = sim.forward(x0, th, T, policy_index, ey)
         ctx.sim, ctx.saved = sim, (X, th, policy_index, ey)
@@ -291,6 +292,7 @@ class ClosedLoopFunction(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, gY, gU):
+        """The adjoint of :meth:`forward`: the gradient with respect to `theta` only."""
         X, th, pidx, ey = ctx.saved
         N, T = X.shape[:2]
         gY = (np.zeros((N, T, ctx.sim.plant.n_outputs)) if gY is None

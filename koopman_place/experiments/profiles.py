@@ -7,7 +7,7 @@ from systems import PAPER_SYSTEMS
 
 
 
-__all__ = ['EVAL_SEED_OFFSET', 'METHOD_GROUPS', 'MULTI_INPUT_TARGETS', 'PAPER_SYSTEMS', 'PROFILES', 'Profile', 'TARGETS', 'get_profile']
+__all__ = ['EVAL_SEED_OFFSET', 'METHOD_GROUPS', 'MULTI_INPUT_TARGETS', 'PROFILES', 'Profile', 'TARGETS', 'get_profile']
 
 
 #: The paper's six targets as ``(|lambda|, arg lambda)``; the poles are ``{lambda, conj(lambda)}``.
