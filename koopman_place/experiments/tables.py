@@ -39,7 +39,8 @@ MODEL_BASED_ORDER = ("pathwise", "rl-pathwise", "linearize", "koopman")
 METHOD_LABELS = {"koopman": "Ours", "sl": "SL", "sn": "SN", "rl": "RL", "linearize": "LIN",
                  "pathwise": "Ours-PW", "rl-pathwise": "RL-PW"}
 SYSTEM_LABELS = {"vanderpol": "Van der Pol", "fitzhugh_nagumo": "FitzHugh-Nagumo",
-                 "duffing": "Duffing", "rossler": "Rossler"}
+                 "duffing": "Duffing", "rossler": "Rossler",
+                 "coupled_oscillators": "Coupled oscillators"}
 _PAPER_METHOD = {"koopman": "ours", "sl": "sl", "sn": "sn", "rl": "rl"}
 _SYSTEM_ORDER = ("vanderpol", "fitzhugh_nagumo", "duffing", "rossler")
 _BEGIN_DISCUSSION = "<!-- BEGIN DISCUSSION: human-written, read from {path}; edit that file -->"
