@@ -220,6 +220,7 @@ def results_markdown(out, *, discussion=None, command=None, profile=None, alpha=
 
     if one_to_one is not None:
         recs2 = read_records(one_to_one)
+        run2, failed2 = _run_lines(one_to_one, recs2, read_manifest(one_to_one))
         # Methods that do not train on the metric (SL, SN, LIN) are the same
         # controllers under either metric: where the one-to-one sweep did not
         # run them, their one-to-one scores on the same evaluation runs come
@@ -235,7 +236,6 @@ def results_markdown(out, *, discussion=None, command=None, profile=None, alpha=
                  "one-to-one error (their own sweep, below); SL, SN and LIN do not train on the "
                  "metric, so where that sweep did not run them their columns are the one-to-one "
                  "scores of the Table 1 controllers on the same evaluation runs.\n")
-        run2, failed2 = _run_lines(one_to_one, recs2, read_manifest(one_to_one))
         failed += failed2
         L += run2
         L += _comparison_lines(rows2, recs2, None)
