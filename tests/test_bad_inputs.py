@@ -636,10 +636,12 @@ def test_two_concurrent_sweeps_share_the_work(tmp_path):
     procs = [subprocess.Popen([sys.executable, str(script), str(out), str(i)], env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for i in range(2)]
-    deadline = time.time() + 120
-    while not all((out / f"ready-{i}").exists() for i in range(2)):
-        assert time.time() < deadline, [p.poll() for p in procs]
+    for _ in range(2400):          # a hang guard (about 2 minutes), not a speed test
+        if all((out / f"ready-{i}").exists() for i in range(2)):
+            break
         time.sleep(0.05)
+    else:
+        raise AssertionError(f"the two sweeps never got ready: {[p.poll() for p in procs]}")
     (out / "go").touch()
     reports = []
     for p in procs:
