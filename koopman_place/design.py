@@ -40,9 +40,8 @@ def _check_method(method, system):
         raise ValueError(f"method must be one of {available_methods()}, got {method!r}")
     spec = get_method(method)
     if spec.single_input and system.n_inputs != 1:
-        raise ValueError(f"method {method!r} uses Ackermann's formula, which is single-input, but "
-                         f"system {system.name!r} has {system.n_inputs} inputs; only method 'rl' "
-                         f"supports several inputs")
+        raise ValueError(f"method {method!r} designs for single-input plants only, but system "
+                         f"{system.name!r} has {system.n_inputs} inputs")
     if not system.has_input_bounds:
         raise ValueError(f"system {system.name!r} has no finite input bounds; every method needs "
                          f"them (random-control identification data, exploration noise sigma^2 = "
@@ -118,7 +117,7 @@ def design_pole_placement(system, poles, method="koopman", seed=0, **options):
     Parameters
     ----------
     system : systems.ControlSystem
-        Single-input for the Ackermann methods, with finite input bounds.
+        Any number of inputs, with finite input bounds.
     poles : array_like of complex
         The whole target set, closed under complex conjugation (as MATLAB's
         ``place``); its length K sets the latent dimension of the Koopman
