@@ -150,7 +150,7 @@ def design_pole_placement(system, poles, method="koopman", seed=0, **options):
         seed, or a system that is not a ``systems.ControlSystem``.
     ValueError
         For an unknown method, poles that are not conjugate-closed or of the
-        wrong count, a multi-input system with an Ackermann method, a
+        wrong count, a multi-input system with a single-input method, a
         system without input bounds or with bounds of zero width, a seed
         outside ``[0, 2**63 - 1]``, or an option out of range.
     ControllabilityError
