@@ -502,16 +502,21 @@ def _cond_2x2(c):
                        torch.full_like(f, torch.inf))
 
 
-def _raise_uncontrollable(ok, cond, finite, max_cond):
-    if not bool(finite.all()):
-        raise ControllabilityError("the controllability matrix or Delta(A) overflowed; "
-                                   "rescale A and B")
+def _worst_rejected(ok, cond):
+    """The rejected mask, the worst rejected condition number and where it is, for error messages."""
     bad = ~ok
     worst = torch.where(bad, cond, torch.zeros_like(cond))
     flat = int(torch.argmax(worst.reshape(-1)))
     index = tuple(int(i) for i in np.unravel_index(flat, tuple(cond.shape))) if cond.ndim else ()
     where = f" at batch index {index}" if index else ""
-    value = float(cond.reshape(-1)[flat])
+    return bad, float(cond.reshape(-1)[flat]), where
+
+
+def _raise_uncontrollable(ok, cond, finite, max_cond):
+    if not bool(finite.all()):
+        raise ControllabilityError("the controllability matrix or Delta(A) overflowed; "
+                                   "rescale A and B")
+    bad, value, where = _worst_rejected(ok, cond)
     if value >= _COND_LIMIT:
         what = ("(A, B) is not controllable: the controllability matrix is singular to "
                 f"working precision (condition number {value:.3g})")

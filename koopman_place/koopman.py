@@ -74,13 +74,16 @@ def _sn_candidate(policy, j):
     return psi, policy.params["A"][j:j + 1].detach().clone(), policy.params["B"][j:j + 1].detach().clone()
 
 
-def initial_policy(plant, jobs, options, cache):
+def initial_policy(plant, jobs, options, cache, extra=None):
     """The starting policy of every job and a per-job report of the candidates (decision D12).
 
     ``options.init == "sn"`` is the paper's start (the SN fit); the other
     choices also build data-driven linear starts
     (:func:`koopman_place.initialisation.linear_candidates`) and keep, per
     job, the one with the lowest error on the engine's validation runs.
+    `extra` (per job, ``None`` or a further ``(psi_layers, A, B)`` start,
+    named ``"linearize"``) joins the candidates; it is ignored with
+    ``init == "sn"``.
     """
     sn_fits = sn_fits_for(plant, jobs, options, cache) if options.init in ("select", "sn") else {}
     if options.init == "sn":
@@ -98,6 +101,8 @@ def initial_policy(plant, jobs, options, cache):
             cands = {k: v for k, v in cands.items() if k.startswith("local")}
         if sn_policy is not None:
             cands["sn"] = _sn_candidate(sn_policy, j)
+        if extra is not None and extra[j] is not None:
+            cands["linearize"] = extra[j]
         if not cands:
             raise ValueError(f"no initialisation of kind {options.init!r} could place the poles "
                              f"{target} for seed {seed}")
@@ -265,12 +270,9 @@ def design_pathwise(plant, jobs, options, *, cache):
     """
     from .pathwise_train import train_pathwise
     t0 = time.perf_counter()
-    policy, report, candidates = initial_policy(plant, jobs, options, cache)
-    extra = [model_based_candidate(plant, target, seed, options) for target, seed in jobs]
-    if any(c is not None for c in extra):
-        candidates = [dict(c, **({"linearize": e} if e is not None else {}))
-                      for c, e in zip(candidates, extra)]
-        policy, report = select_initialisation(plant, jobs, candidates, options)
+    extra = None if options.init == "sn" else [
+        model_based_candidate(plant, target, seed, options) for target, seed in jobs]
+    policy, report, _ = initial_policy(plant, jobs, options, cache, extra=extra)
     t_init = time.perf_counter() - t0
     results = train_pathwise(plant, policy, policy.poles, [s for _, s in jobs],
                              _pathwise_config(options), callback=options.callback)

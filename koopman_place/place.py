@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from ._validation import check_pole_batch
-from .acker import (_COND_LIMIT, ControllabilityError, _as_real_tensor, _check_max_cond,
+from .acker import (_COND_LIMIT, ControllabilityError, _worst_rejected, _as_real_tensor, _check_max_cond,
                     _check_pair, _cond_2x2)
 
 __all__ = ["place", "place_np", "robust_gain_parameters", "gain_parameters",
@@ -644,12 +644,7 @@ def _commutant_dim(canon, J):
 
 
 def _raise_rejected(ok, cond, max_cond):
-    bad = ~ok
-    worst = torch.where(bad, cond, torch.zeros_like(cond))
-    flat = int(torch.argmax(worst.reshape(-1)))
-    index = tuple(int(i) for i in np.unravel_index(flat, tuple(cond.shape))) if cond.ndim else ()
-    where = f" at batch index {index}" if index else ""
-    value = float(cond.reshape(-1)[flat])
+    bad, value, where = _worst_rejected(ok, cond)
     if value >= _COND_LIMIT:
         what = ("the poles cannot be placed: the closed-loop eigenvector matrix is singular "
                 f"to working precision (condition number {value:.3g}); (A, B) is "

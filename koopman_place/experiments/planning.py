@@ -5,9 +5,10 @@ import hashlib
 import json
 
 import numpy as np
+from systems import PAPER_SYSTEMS
 
 
-from .profiles import EVAL_SEED_OFFSET, METHOD_GROUPS, PAPER_SYSTEMS, TARGETS, _SCHEMA, _SYSTEM_COST, get_profile
+from .profiles import EVAL_SEED_OFFSET, METHOD_GROUPS, TARGETS, _SCHEMA, _SYSTEM_COST, get_profile
 
 __all__ = ['RunSpec', 'Unit', 'eval_seed', 'plan_runs', 'plan_units', 'run_config', 'run_id', 'target_poles']
 

@@ -2,7 +2,6 @@
 
 import dataclasses
 
-from systems import PAPER_SYSTEMS
 
 
 
