@@ -12,6 +12,8 @@ back to CasADi's virtual machine, which gives the same numbers more slowly.
 import ctypes
 import hashlib
 import os
+import platform
+import re
 import shutil
 import subprocess
 import sys
@@ -21,9 +23,28 @@ import warnings
 import casadi as ca
 import numpy as np
 
-__all__ = ["cache_dir", "compiler_available", "build_library"]
+__all__ = ["cache_dir", "compiler_available", "build_library", "lane_source"]
 
-_CFLAGS = ["-O3", "-fPIC", "-shared", "-fno-fast-math"]
+# No contraction of a*b+c into FMA: every instruction set, and the lane code and the one-run
+# code, must round alike. -march=native only widens the vectors of the lane code (dropped when
+# the compiler refuses it); the libraries are cached per processor.
+_CFLAGS = ["-O3", "-fPIC", "-shared", "-fno-fast-math", "-ffp-contract=off"]
+_ARCH_FLAGS = ["-march=native"]
+
+
+def _processor_id():
+    """What -march=native depends on: the processor's model and feature flags."""
+    info = platform.processor() + platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith(("model name", "flags", "Features")):
+                    info += line
+                if line.strip() == "":
+                    break
+    except OSError:
+        pass
+    return info
 _c_ptr = ctypes.POINTER(ctypes.c_double)
 _i_ptr = ctypes.POINTER(ctypes.c_longlong)
 
@@ -70,6 +91,75 @@ def _generate(functions):
             return fh.read()
 
 
+_DECL = re.compile(r"^\s*casadi_real\s+(a\d+(?:\s*,\s*a\d+)*)\s*;\s*$")
+_ASSIGN = re.compile(r"^\s*(a\d+)=(.*);\s*$")
+_STORE = re.compile(r"^\s*if \(res\[(\d+)\]!=0\) res\[\1\]\[(\d+)\]=(a\d+);\s*$")
+_READ = re.compile(r"arg\[(\d+)\]\? arg\[\1\]\[(\d+)\] : 0")
+_LOCAL = re.compile(r"\ba(\d+)\b")
+
+
+def lane_source(function, lanes, name):
+    """C source of `function` evaluated for `lanes` independent inputs at once, or None.
+
+    CasADi generates an SX function as straight-line code on scalar locals.
+    One closed-loop step is a long chain of dependent operations, so one run
+    at a time leaves the processor waiting on each result. This rewrites
+    every statement as a loop over `lanes` runs (each local becomes an array),
+    so that independent runs fill the pipeline and the compiler can pack
+    them into vector instructions. Each lane performs exactly the operations
+    of the one-run code in the same order, and FMA contraction is off, so
+    the results are bitwise the same.
+
+    The generated function is ``int name(const casadi_real** arg,
+    casadi_real** res)``: input ``i`` of lane ``l`` is ``arg[i * lanes + l]``
+    and output ``j`` of lane ``l`` is ``res[j * lanes + l]``; no pointer may
+    be NULL. The source relies on the helpers (``casadi_sq``, ...) of the
+    same function's ordinary generated code, which must be in the same file.
+
+    Returns None when the generated code has a statement this rewriting does
+    not know (the caller then keeps the one-run path).
+    """
+    lanes = int(lanes)
+    code = _generate([function])
+    start = code.find("static int casadi_f0(")
+    if start < 0:
+        return None
+    body_start = code.index("{", start) + 1
+    end = code.find("\n}\n", body_start)
+    if end < 0:
+        return None
+    out = [f"static int {name}(const casadi_real** arg, casadi_real** res) {{"]
+    for line in code[body_start:end].splitlines():
+        if not line.strip():
+            continue
+        m = _DECL.match(line)
+        if m:
+            names = [v.strip() for v in m.group(1).split(",")]
+            out.append("  casadi_real " + ", ".join(f"{v}[{lanes}]" for v in names) + ";")
+            continue
+        m = _STORE.match(line)
+        if m:
+            j, k, v = m.groups()
+            out.append(f"  for (int l = 0; l < {lanes}; ++l) res[{j} * {lanes} + l][{k}] = {v}[l];")
+            continue
+        m = _ASSIGN.match(line)
+        if m:
+            target, expr = m.groups()
+            rest = _READ.sub("", expr)
+            if "arg" in rest or "res" in rest or "w[" in rest:
+                return None
+            expr = _READ.sub(lambda r: f"arg[{r.group(1)} * {lanes} + l][{r.group(2)}]", expr)
+            expr = _LOCAL.sub(lambda r: f"a{r.group(1)}[l]", expr)
+            out.append(f"  for (int l = 0; l < {lanes}; ++l) {target}[l]={expr};")
+            continue
+        if line.strip() == "return 0;":
+            out.append("  return 0;")
+            continue
+        return None
+    out.append("}")
+    return "\n".join(out) + "\n"
+
+
 def build_library(functions, driver_source):
     """Generate, compile (or reuse) and load a library of CasADi functions plus a C driver.
 
@@ -88,7 +178,8 @@ def build_library(functions, driver_source):
     if not compiler_available():
         return None
     source = _generate(functions) + "\n" + driver_source
-    key = hashlib.sha256((source + " ".join(_CFLAGS) + sys.platform).encode()).hexdigest()[:24]
+    key = hashlib.sha256((source + " ".join(_CFLAGS + _ARCH_FLAGS) + sys.platform
+                          + _processor_id()).encode()).hexdigest()[:24]
     folder = cache_dir()
     lib_path = os.path.join(folder, f"kp_{key}.so")
     if not os.path.exists(lib_path):
@@ -97,8 +188,12 @@ def build_library(functions, driver_source):
             fh.write(source)
         tmp_lib = src_path[:-2] + ".so"
         try:
-            subprocess.run([_compiler(), *_CFLAGS, src_path, "-o", tmp_lib, "-lm"],
-                           check=True, capture_output=True, text=True)
+            try:
+                subprocess.run([_compiler(), *_CFLAGS, *_ARCH_FLAGS, src_path, "-o", tmp_lib, "-lm"],
+                               check=True, capture_output=True, text=True)
+            except subprocess.CalledProcessError:
+                subprocess.run([_compiler(), *_CFLAGS, src_path, "-o", tmp_lib, "-lm"],
+                               check=True, capture_output=True, text=True)
             # Atomic, so that parallel workers never load a half-written library.
             os.replace(tmp_lib, lib_path)
         except (OSError, subprocess.CalledProcessError) as exc:

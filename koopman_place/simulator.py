@@ -145,6 +145,71 @@ int kp_closed_loop(casadi_int N, casadi_int T, const casadi_real* x0, const casa
 }
 """
 
+_DRIVER_LANES = r"""
+/* The closed loop of kp_closed_loop, KP_LANES runs at a time (cl_step_lanes), then the remaining
+   runs one by one. Same arguments and outputs; bitwise the same numbers. A group whose state goes
+   non-finite is run to its end, so that the reported run and step are those of the one-run driver:
+   the lowest such run, at its first non-finite step. */
+int kp_closed_loop_lanes(casadi_int N, casadi_int T, const casadi_real* x0, const casadi_real* ey,
+                         const casadi_real* eu, const casadi_real* theta, const casadi_int* pidx,
+                         casadi_real* X, casadi_real* Y, casadi_real* U, casadi_int* bad) {
+  const casadi_real* arg[4 * KP_LANES];
+  casadi_real* res[3 * KP_LANES];
+  casadi_int first[KP_LANES];
+  casadi_int G = (N / KP_LANES) * KP_LANES;
+  for (casadi_int g = 0; g < G; g += KP_LANES) {
+    for (int l = 0; l < KP_LANES; ++l) {
+      casadi_int r = g + l;
+      memcpy(X + r * T * KP_NX, x0 + r * KP_NX, KP_NX * sizeof(casadi_real));
+      arg[3 * KP_LANES + l] = theta + pidx[r] * KP_NTHETA;
+      first[l] = -1;
+    }
+    int any_bad = 0;
+    for (casadi_int t = 0; t + 1 < T; ++t) {
+      for (int l = 0; l < KP_LANES; ++l) {
+        casadi_int r = g + l;
+        casadi_real* Xr = X + r * T * KP_NX;
+        arg[l] = Xr + t * KP_NX;
+        arg[KP_LANES + l] = ey ? ey + (r * T + t) * KP_NY : kp_zeros;
+        arg[2 * KP_LANES + l] = eu ? eu + (r * (T - 1) + t) * KP_NU : kp_zeros;
+        res[l] = Xr + (t + 1) * KP_NX;
+        res[KP_LANES + l] = Y + (r * T + t) * KP_NY;
+        res[2 * KP_LANES + l] = U + (r * (T - 1) + t) * KP_NU;
+      }
+      cl_step_lanes(arg, res);
+      for (int l = 0; l < KP_LANES; ++l)
+        if (first[l] < 0 && !kp_finite(res[l])) { first[l] = t; any_bad = 1; }
+    }
+    if (any_bad) {
+      for (int l = 0; l < KP_LANES; ++l)
+        if (first[l] >= 0) { bad[0] = g + l; bad[1] = first[l]; return KP_NONFINITE; }
+    }
+  }
+  int flag = 0;
+  if (G < N) {
+    /* The remaining runs, with their last measurement, by the one-run driver. */
+    flag = kp_closed_loop(N - G, T, x0 + G * KP_NX, ey ? ey + G * T * KP_NY : 0,
+                          eu ? eu + G * (T - 1) * KP_NU : 0, theta, pidx + G,
+                          X + G * T * KP_NX, Y + G * T * KP_NY, U + G * (T - 1) * KP_NU, bad);
+    if (flag == KP_NONFINITE) bad[0] += G;
+    if (flag) return flag;
+  }
+  kp_mem m; kp_work_fun works[1] = {meas_work};
+  if (kp_alloc(&m, works, 1)) return -1;
+  for (casadi_int r = 0; r < G && !flag; ++r) {
+    m.arg[0] = X + (r * T + T - 1) * KP_NX;
+    m.arg[1] = ey ? ey + (r * T + T - 1) * KP_NY : kp_zeros;
+    m.res[0] = Y + (r * T + T - 1) * KP_NY;
+    flag = meas(m.arg, m.res, m.iw, m.w, 0);
+  }
+  kp_free(&m);
+  return flag;
+}
+"""
+
+#: Runs advanced together by the compiled closed loop (0 or 1: one run at a time).
+LANES = 8
+
 
 class FastSimulator:
     """Compiled RK4 simulator of a plant, optionally closing the loop with an MLP policy.
@@ -158,6 +223,11 @@ class FastSimulator:
         simulation is available.
     substeps : int, optional
         RK4 steps per sample time; ``plant.rk4_substeps`` by default.
+    lanes : int, optional
+        Runs the compiled closed loop advances together (:data:`LANES` by
+        default; 1 advances one run at a time). The numbers are bitwise the
+        same for every value; more lanes hide the latency of each step's
+        chain of operations (see :func:`koopman_place._compiled.lane_source`).
 
     Raises
     ------
@@ -180,7 +250,8 @@ class FastSimulator:
     (1, 10, 2)
     """
 
-    def __init__(self, plant, layer_sizes=None, substeps=None):
+    def __init__(self, plant, layer_sizes=None, substeps=None, lanes=None):
+        lanes = LANES if lanes is None else int(lanes)
         self.plant = plant
         self.substeps = plant.rk4_substeps if substeps is None else int(substeps)
         n, D, J = plant.n_states, plant.n_outputs, plant.n_inputs
@@ -209,6 +280,12 @@ class FastSimulator:
         defines = (f"#define KP_NX {n}\n#define KP_NY {D}\n#define KP_NU {J}\n"
                    f"#define KP_NTHETA {max(self.n_theta, 1)}\n#define KP_MAXDIM {max(n, D, J)}\n")
         driver = defines + _DRIVER + (_DRIVER_CLOSED if self.layer_sizes else "")
+        self.lanes = 1
+        if self.layer_sizes and lanes > 1:
+            lane_code = _compiled.lane_source(functions[-1], lanes, "cl_step_lanes")
+            if lane_code is not None:
+                self.lanes = int(lanes)
+                driver += f"#define KP_LANES {self.lanes}\n" + lane_code + _DRIVER_LANES
         self._lib = _compiled.build_library(functions, driver)
         self.backend = "compiled" if self._lib is not None else "casadi-vm"
         self._maps = {}
@@ -350,7 +427,8 @@ class FastSimulator:
             return self._closed_loop_vm(x0, theta, T, policy_index, ey, eu, X, Y, U)
         c = _compiled.as_c
         bad = np.zeros(2, dtype=np.int64)
-        self._check(self._lib.kp_closed_loop(
+        driver = self._lib.kp_closed_loop_lanes if self.lanes > 1 else self._lib.kp_closed_loop
+        self._check(driver(
             _ll(N), _ll(T), c(x0, (N, n), "x0"),
             None if ey is None else c(ey, (N, T, D), "ey"),
             None if eu is None else c(eu, (N, T - 1, J), "eu"),

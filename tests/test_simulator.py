@@ -116,3 +116,67 @@ def test_bad_arguments():
         sim.closed_loop(np.zeros((2, 2)), np.zeros((1, sim.n_theta)), 10, np.array([0, 1]))
     with pytest.raises(ValueError, match="ey"):
         sim.closed_loop(np.zeros((1, 2)), np.zeros((1, sim.n_theta)), 10, ey=np.zeros((1, 9, 2)))
+
+
+def _user_plant():
+    """A plant whose step uses functions and branches the paper plants do not (sin, exp, if_else)."""
+    import casadi as ca
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u", 1)
+    rhs = ca.vertcat(x[1], -ca.sin(x[0]) - 0.1 * ca.exp(-x[1] ** 2) * x[1]
+                     + ca.if_else(x[0] > 0, 0.5, -0.5) * u)
+    return systems.ControlSystem(x, u, rhs, dt=0.05, state_bounds=(-3, 3), input_bounds=(-1, 1),
+                                 initial_state=(-1, 1), output=[x[0], x[1] ** 2])
+
+
+@pytest.mark.parametrize("name", list(systems.SYSTEMS) + ["user"])
+@pytest.mark.parametrize("lanes", [2, 8])
+def test_lanes_are_bitwise_the_one_run_loop(name, lanes):
+    """Several runs per compiled step (any lane count, any N) give exactly the one-run numbers."""
+    plant = _user_plant() if name == "user" else systems.SYSTEMS[name]()
+    D, J = plant.n_outputs, plant.n_inputs
+    rng = np.random.default_rng(2)
+    N, T = 2 * lanes + 3, 60            # full groups and a remainder run one by one
+    one = FastSimulator(plant, (D, 8, 2, J), lanes=1)
+    many = FastSimulator(plant, (D, 8, 2, J), lanes=lanes)
+    if not _compiled.compiler_available():
+        pytest.skip("no C compiler")
+    assert (one.lanes, many.lanes) == (1, lanes)
+    theta = 0.7 * rng.standard_normal((3, one.n_theta))
+    pidx = rng.integers(0, 3, N)
+    x0 = plant.sample_initial_states(N, rng)
+    ey = plant.measurement_noise(rng, N, T)
+    eu = rng.standard_normal((N, T - 1, J))
+    for a, b in zip(one.closed_loop(x0, theta, T, pidx, ey, eu), many.closed_loop(x0, theta, T, pidx, ey, eu)):
+        np.testing.assert_array_equal(a, b)
+    # Without noise arrays (the drivers' zero inputs).
+    for a, b in zip(one.closed_loop(x0, theta, T, pidx), many.closed_loop(x0, theta, T, pidx)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_lanes_report_the_same_run_and_step():
+    """In a group, a later run that diverges first does not hide an earlier run's divergence."""
+    import casadi as ca
+    from systems import SimulationError
+    x = ca.SX.sym("x", 1)
+    u = ca.SX.sym("u", 1)
+    plant = systems.ControlSystem(x, u, 1e3 * x ** 5 + u, state_bounds=(-1e300, 1e300),
+                                  input_bounds=(-1, 1), initial_state=(-1, 1))
+    x0 = np.array([[0.0], [0.3], [0.0], [3.0], [0.0]])   # run 3 diverges first, run 1 later
+    reports = []
+    for lanes in (1, 4):
+        sim = FastSimulator(plant, (1, 2, 1), lanes=lanes)
+        with pytest.raises(SimulationError) as info:
+            sim.closed_loop(x0, np.zeros((1, sim.n_theta)), T=40)
+        reports.append((info.value.run, info.value.step))
+    assert reports[0] == reports[1] and reports[0][0] == 1
+
+
+def test_lane_source_refuses_what_it_does_not_know():
+    import casadi as ca
+    x = ca.MX.sym("x", 2)
+    f = ca.Function("f", [x], [ca.mtimes(ca.DM([[1, 2], [3, 4]]), x)])
+    assert _compiled.lane_source(f, 4, "f_lanes") is None
+    xs = ca.SX.sym("x", 2)
+    code = _compiled.lane_source(ca.Function("g", [xs], [ca.sin(xs[0]) * xs[1]]), 4, "g_lanes")
+    assert code.startswith("static int g_lanes(") and "a0[4]" in code
