@@ -23,7 +23,7 @@ import warnings
 import casadi as ca
 import numpy as np
 
-__all__ = ["cache_dir", "compiler_available", "build_library", "lane_source"]
+__all__ = ["cache_dir", "compiler_available", "build_library", "lane_helpers", "lane_source"]
 
 # No contraction of a*b+c into FMA: every instruction set, and the lane code and the one-run
 # code, must round alike. -march=native only widens the vectors of the lane code (dropped when
@@ -98,23 +98,54 @@ _READ = re.compile(r"arg\[(\d+)\]\? arg\[\1\]\[(\d+)\] : 0")
 _LOCAL = re.compile(r"\ba(\d+)\b")
 
 
+_ARITH = re.compile(r"^[\sa\d.eE+\-*/()]*$")
+_CALL1 = re.compile(r"^casadi_(sq|fabs)\((a\d+)\)$")
+_CALL2 = re.compile(r"^casadi_(fmax|fmin)\((a\d+),(a\d+)\)$")
+
+
+def lane_helpers(lanes):
+    """C definitions the code of :func:`lane_source` needs, for `lanes` lanes.
+
+    ``kp_vec`` holds one double per lane (a GCC/Clang vector type);
+    ``kp_vmax``/``kp_vmin`` are ``fmax``/``fmin`` as the C library computes
+    them on x86-64 (``maxsd``/``minsd``: the second argument when the two
+    are equal, the other one when one is NaN), lane by lane and branch-free.
+    """
+    lanes = int(lanes)
+    return f"""
+typedef double kp_vec __attribute__((vector_size({8 * lanes})));
+typedef long long kp_ivec __attribute__((vector_size({8 * lanes})));
+typedef double kp_uvec __attribute__((vector_size({8 * lanes}), aligned(8)));
+static inline kp_vec kp_vsel(kp_ivec m, kp_vec x, kp_vec y) {{
+  return (kp_vec) ((m & (kp_ivec) x) | (~m & (kp_ivec) y));
+}}
+static inline kp_vec kp_vmax(kp_vec x, kp_vec y) {{ return kp_vsel((x > y) | (y != y), x, y); }}
+static inline kp_vec kp_vmin(kp_vec x, kp_vec y) {{ return kp_vsel((x < y) | (y != y), x, y); }}
+static inline kp_vec kp_vabs(kp_vec x) {{ return (kp_vec) ((kp_ivec) x & 0x7fffffffffffffffLL); }}
+static inline kp_vec kp_splat(double c) {{ kp_vec v; for (int l = 0; l < {lanes}; ++l) v[l] = c; return v; }}
+"""
+
+
 def lane_source(function, lanes, name):
     """C source of `function` evaluated for `lanes` independent inputs at once, or None.
 
     CasADi generates an SX function as straight-line code on scalar locals.
     One closed-loop step is a long chain of dependent operations, so one run
-    at a time leaves the processor waiting on each result. This rewrites
-    every statement as a loop over `lanes` runs (each local becomes an array),
-    so that independent runs fill the pipeline and the compiler can pack
-    them into vector instructions. Each lane performs exactly the operations
-    of the one-run code in the same order, and FMA contraction is off, so
-    the results are bitwise the same.
+    at a time leaves the processor waiting on each result. This rewrites the
+    code for `lanes` runs at once: each local becomes a vector with one
+    element per run, arithmetic statements become vector instructions, and
+    any other statement (a library call, a comparison, a branch) runs lane by
+    lane. Each lane performs exactly the operations of the one-run code in
+    the same order, and FMA contraction is off, so the results are bitwise
+    the same.
 
-    The generated function is ``int name(const casadi_real** arg,
-    casadi_real** res)``: input ``i`` of lane ``l`` is ``arg[i * lanes + l]``
-    and output ``j`` of lane ``l`` is ``res[j * lanes + l]``; no pointer may
-    be NULL. The source relies on the helpers (``casadi_sq``, ...) of the
-    same function's ordinary generated code, which must be in the same file.
+    The generated function is ``int name(const casadi_real** in,
+    casadi_real** res)``. Input ``i`` is one lane-major buffer: its element
+    ``j`` for lane ``l`` is ``in[i][j * lanes + l]``. Output ``j`` of lane
+    ``l`` is written through ``res[j * lanes + l]``. No pointer may be NULL.
+    The source needs :func:`lane_helpers` and the helpers (``casadi_sq``,
+    ...) of the same function's ordinary generated code, earlier in the
+    same file.
 
     Returns None when the generated code has a statement this rewriting does
     not know (the caller then keeps the one-run path).
@@ -128,34 +159,47 @@ def lane_source(function, lanes, name):
     end = code.find("\n}\n", body_start)
     if end < 0:
         return None
-    out = [f"static int {name}(const casadi_real** arg, casadi_real** res) {{"]
+    loop = f"for (int l = 0; l < {lanes}; ++l)"
+    out = [f"static int {name}(const casadi_real** in, casadi_real** res) {{"]
     for line in code[body_start:end].splitlines():
         if not line.strip():
             continue
         m = _DECL.match(line)
         if m:
-            names = [v.strip() for v in m.group(1).split(",")]
-            out.append("  casadi_real " + ", ".join(f"{v}[{lanes}]" for v in names) + ";")
+            out.append("  kp_vec " + ", ".join(v.strip() for v in m.group(1).split(",")) + ";")
             continue
         m = _STORE.match(line)
         if m:
             j, k, v = m.groups()
-            out.append(f"  for (int l = 0; l < {lanes}; ++l) res[{j} * {lanes} + l][{k}] = {v}[l];")
+            out.append(f"  {loop} res[{j} * {lanes} + l][{k}] = {v}[l];")
             continue
         m = _ASSIGN.match(line)
-        if m:
-            target, expr = m.groups()
-            rest = _READ.sub("", expr)
-            if "arg" in rest or "res" in rest or "w[" in rest:
-                return None
-            expr = _READ.sub(lambda r: f"arg[{r.group(1)} * {lanes} + l][{r.group(2)}]", expr)
-            expr = _LOCAL.sub(lambda r: f"a{r.group(1)}[l]", expr)
-            out.append(f"  for (int l = 0; l < {lanes}; ++l) {target}[l]={expr};")
-            continue
-        if line.strip() == "return 0;":
-            out.append("  return 0;")
-            continue
-        return None
+        if not m:
+            if line.strip() == "return 0;":
+                out.append("  return 0;")
+                continue
+            return None
+        target, expr = m.groups()
+        if "arg" in _READ.sub("", expr) or "res" in expr or "w[" in expr:
+            return None
+        vec = _READ.sub(lambda r: f"(*(const kp_uvec*) (in[{r.group(1)}] + {r.group(2)} * {lanes}))",
+                        expr)
+        call1, call2 = _CALL1.match(expr), _CALL2.match(expr)
+        if _READ.fullmatch(expr) or _ARITH.match(_READ.sub("", expr)):
+            if _LOCAL.search(expr) or _READ.search(expr):
+                out.append(f"  {target}={vec};")
+            else:
+                out.append(f"  {target}=kp_splat({expr});")
+        elif call1:
+            f, x = call1.groups()
+            out.append(f"  {target}=({x}*{x});" if f == "sq" else f"  {target}=kp_vabs({x});")
+        elif call2:
+            f, x, y = call2.groups()
+            out.append(f"  {target}=kp_v{f[1:]}({x},{y});")
+        else:
+            scalar = _READ.sub(lambda r: f"in[{r.group(1)}][{r.group(2)} * {lanes} + l]", expr)
+            scalar = _LOCAL.sub(lambda r: f"a{r.group(1)}[l]", scalar)
+            out.append(f"  {{ kp_vec t_; {loop} t_[l]={scalar}; {target}=t_; }}")
     out.append("}")
     return "\n".join(out) + "\n"
 

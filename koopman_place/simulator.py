@@ -146,48 +146,65 @@ int kp_closed_loop(casadi_int N, casadi_int T, const casadi_real* x0, const casa
 """
 
 _DRIVER_LANES = r"""
-/* The closed loop of kp_closed_loop, KP_LANES runs at a time (cl_step_lanes), then the remaining
-   runs one by one. Same arguments and outputs; bitwise the same numbers. A group whose state goes
-   non-finite is run to its end, so that the reported run and step are those of the one-run driver:
-   the lowest such run, at its first non-finite step. */
+/* The closed loop of kp_closed_loop, KP_LANES runs at a time (cl_step_lanes). Same arguments and
+   outputs; bitwise the same numbers. A last partial group of two or more runs is padded with copies
+   of its first run, whose outputs go to scratch; a single last run takes the one-run driver. A group
+   whose state goes non-finite is run to its end, so that the reported run and step are those of
+   the one-run driver: the lowest such run, at its first non-finite step. */
 int kp_closed_loop_lanes(casadi_int N, casadi_int T, const casadi_real* x0, const casadi_real* ey,
                          const casadi_real* eu, const casadi_real* theta, const casadi_int* pidx,
                          casadi_real* X, casadi_real* Y, casadi_real* U, casadi_int* bad) {
-  const casadi_real* arg[4 * KP_LANES];
-  casadi_real* res[3 * KP_LANES];
-  casadi_int first[KP_LANES];
-  casadi_int G = (N / KP_LANES) * KP_LANES;
-  for (casadi_int g = 0; g < G; g += KP_LANES) {
-    for (int l = 0; l < KP_LANES; ++l) {
-      casadi_int r = g + l;
-      memcpy(X + r * T * KP_NX, x0 + r * KP_NX, KP_NX * sizeof(casadi_real));
-      arg[3 * KP_LANES + l] = theta + pidx[r] * KP_NTHETA;
+  enum { L = KP_LANES };
+  casadi_real xin[KP_NX * L], eyin[KP_NY * L], euin[KP_NU * L];
+  casadi_real pad_x[KP_NX], pad_y[KP_NY], pad_u[KP_NU];
+  casadi_real* thin = (casadi_real*) malloc(sizeof(casadi_real) * KP_NTHETA * L);
+  if (!thin) return -1;
+  const casadi_real* in[4] = {xin, eyin, euin, thin};
+  casadi_real* res[3 * L];
+  casadi_int first[L];
+  casadi_int G = N - N % L;
+  if (N - G >= 2) G = N;             /* pad the last group */
+  for (casadi_int g = 0; g < G; g += L) {
+    int n_real = (int) (N - g < L ? N - g : L);
+    for (int l = 0; l < L; ++l) {
+      casadi_int r = g + (l < n_real ? l : 0);
+      if (l < n_real) memcpy(X + r * T * KP_NX, x0 + r * KP_NX, KP_NX * sizeof(casadi_real));
+      const casadi_real* th = theta + pidx[r] * KP_NTHETA;
+      for (int j = 0; j < KP_NTHETA; ++j) thin[j * L + l] = th[j];
       first[l] = -1;
     }
+    if (!ey) for (int j = 0; j < KP_NY * L; ++j) eyin[j] = 0;
+    if (!eu) for (int j = 0; j < KP_NU * L; ++j) euin[j] = 0;
     int any_bad = 0;
     for (casadi_int t = 0; t + 1 < T; ++t) {
-      for (int l = 0; l < KP_LANES; ++l) {
-        casadi_int r = g + l;
+      for (int l = 0; l < L; ++l) {
+        int real = l < n_real;
+        casadi_int r = g + (real ? l : 0);
         casadi_real* Xr = X + r * T * KP_NX;
-        arg[l] = Xr + t * KP_NX;
-        arg[KP_LANES + l] = ey ? ey + (r * T + t) * KP_NY : kp_zeros;
-        arg[2 * KP_LANES + l] = eu ? eu + (r * (T - 1) + t) * KP_NU : kp_zeros;
-        res[l] = Xr + (t + 1) * KP_NX;
-        res[KP_LANES + l] = Y + (r * T + t) * KP_NY;
-        res[2 * KP_LANES + l] = U + (r * (T - 1) + t) * KP_NU;
+        const casadi_real* xt = Xr + t * KP_NX;
+        for (int j = 0; j < KP_NX; ++j) xin[j * L + l] = xt[j];
+        if (ey) { const casadi_real* e = ey + (r * T + t) * KP_NY;
+                  for (int j = 0; j < KP_NY; ++j) eyin[j * L + l] = e[j]; }
+        if (eu) { const casadi_real* e = eu + (r * (T - 1) + t) * KP_NU;
+                  for (int j = 0; j < KP_NU; ++j) euin[j * L + l] = e[j]; }
+        res[l] = real ? Xr + (t + 1) * KP_NX : pad_x;
+        res[L + l] = real ? Y + (r * T + t) * KP_NY : pad_y;
+        res[2 * L + l] = real ? U + (r * (T - 1) + t) * KP_NU : pad_u;
       }
-      cl_step_lanes(arg, res);
-      for (int l = 0; l < KP_LANES; ++l)
+      cl_step_lanes(in, res);
+      for (int l = 0; l < n_real; ++l)
         if (first[l] < 0 && !kp_finite(res[l])) { first[l] = t; any_bad = 1; }
     }
     if (any_bad) {
-      for (int l = 0; l < KP_LANES; ++l)
+      free(thin);
+      for (int l = 0; l < n_real; ++l)
         if (first[l] >= 0) { bad[0] = g + l; bad[1] = first[l]; return KP_NONFINITE; }
     }
   }
+  free(thin);
   int flag = 0;
   if (G < N) {
-    /* The remaining runs, with their last measurement, by the one-run driver. */
+    /* The last run, with its last measurement, by the one-run driver. */
     flag = kp_closed_loop(N - G, T, x0 + G * KP_NX, ey ? ey + G * T * KP_NY : 0,
                           eu ? eu + G * (T - 1) * KP_NU : 0, theta, pidx + G,
                           X + G * T * KP_NX, Y + G * T * KP_NY, U + G * (T - 1) * KP_NU, bad);
@@ -196,7 +213,7 @@ int kp_closed_loop_lanes(casadi_int N, casadi_int T, const casadi_real* x0, cons
   }
   kp_mem m; kp_work_fun works[1] = {meas_work};
   if (kp_alloc(&m, works, 1)) return -1;
-  for (casadi_int r = 0; r < G && !flag; ++r) {
+  for (casadi_int r = 0; r < G && r < N && !flag; ++r) {
     m.arg[0] = X + (r * T + T - 1) * KP_NX;
     m.arg[1] = ey ? ey + (r * T + T - 1) * KP_NY : kp_zeros;
     m.res[0] = Y + (r * T + T - 1) * KP_NY;
@@ -285,7 +302,8 @@ class FastSimulator:
             lane_code = _compiled.lane_source(functions[-1], lanes, "cl_step_lanes")
             if lane_code is not None:
                 self.lanes = int(lanes)
-                driver += f"#define KP_LANES {self.lanes}\n" + lane_code + _DRIVER_LANES
+                driver += (f"#define KP_LANES {self.lanes}\n" + _compiled.lane_helpers(self.lanes) + lane_code
+                           + _DRIVER_LANES)
         self._lib = _compiled.build_library(functions, driver)
         self.backend = "compiled" if self._lib is not None else "casadi-vm"
         self._maps = {}

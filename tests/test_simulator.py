@@ -136,22 +136,37 @@ def test_lanes_are_bitwise_the_one_run_loop(name, lanes):
     plant = _user_plant() if name == "user" else systems.SYSTEMS[name]()
     D, J = plant.n_outputs, plant.n_inputs
     rng = np.random.default_rng(2)
-    N, T = 2 * lanes + 3, 60            # full groups and a remainder run one by one
     one = FastSimulator(plant, (D, 8, 2, J), lanes=1)
     many = FastSimulator(plant, (D, 8, 2, J), lanes=lanes)
     if not _compiled.compiler_available():
         pytest.skip("no C compiler")
     assert (one.lanes, many.lanes) == (1, lanes)
     theta = 0.7 * rng.standard_normal((3, one.n_theta))
-    pidx = rng.integers(0, 3, N)
-    x0 = plant.sample_initial_states(N, rng)
-    ey = plant.measurement_noise(rng, N, T)
-    eu = rng.standard_normal((N, T - 1, J))
-    for a, b in zip(one.closed_loop(x0, theta, T, pidx, ey, eu), many.closed_loop(x0, theta, T, pidx, ey, eu)):
+    # Full groups only; a last run alone (one-run driver); a padded last group.
+    for N in (2 * lanes, 2 * lanes + 1, 2 * lanes + 3, 3):
+        T = 60
+        pidx = rng.integers(0, 3, N)
+        x0 = plant.sample_initial_states(N, rng)
+        ey = plant.measurement_noise(rng, N, T)
+        eu = rng.standard_normal((N, T - 1, J))
+        for a, b in zip(one.closed_loop(x0, theta, T, pidx, ey, eu),
+                        many.closed_loop(x0, theta, T, pidx, ey, eu)):
+            np.testing.assert_array_equal(a, b)
+        # Without noise arrays (the drivers' zero inputs).
+        for a, b in zip(one.closed_loop(x0, theta, T, pidx), many.closed_loop(x0, theta, T, pidx)):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_lanes_keep_the_sign_of_zero_in_relu():
+    """-0.0 reaching fmax/fmin takes the C library's answer in the lane code too."""
+    plant = systems.vanderpol()
+    one = FastSimulator(plant, (2, 8, 2, 1), lanes=1)
+    many = FastSimulator(plant, (2, 8, 2, 1), lanes=4)
+    theta = np.full((1, one.n_theta), -0.0)
+    x0 = np.array([[0.5, -0.5], [-0.3, 0.2], [0.0, -0.0], [1.0, 1.0], [-1.0, 0.0]])
+    for a, b in zip(one.closed_loop(x0, theta, 30), many.closed_loop(x0, theta, 30)):
         np.testing.assert_array_equal(a, b)
-    # Without noise arrays (the drivers' zero inputs).
-    for a, b in zip(one.closed_loop(x0, theta, T, pidx), many.closed_loop(x0, theta, T, pidx)):
-        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(np.signbit(a), np.signbit(b))
 
 
 def test_lanes_report_the_same_run_and_step():
@@ -179,4 +194,4 @@ def test_lane_source_refuses_what_it_does_not_know():
     assert _compiled.lane_source(f, 4, "f_lanes") is None
     xs = ca.SX.sym("x", 2)
     code = _compiled.lane_source(ca.Function("g", [xs], [ca.sin(xs[0]) * xs[1]]), 4, "g_lanes")
-    assert code.startswith("static int g_lanes(") and "a0[4]" in code
+    assert code.startswith("static int g_lanes(") and "kp_vec a0, a1;" in code
