@@ -101,6 +101,10 @@ _LOCAL = re.compile(r"\ba(\d+)\b")
 _ARITH = re.compile(r"^[\sa\d.eE+\-*/()]*$")
 _CALL1 = re.compile(r"^casadi_(sq|fabs)\((a\d+)\)$")
 _CALL2 = re.compile(r"^casadi_(fmax|fmin)\((a\d+),(a\d+)\)$")
+_CMP = re.compile(r"^\((a\d+)(<|<=|>|>=|==|!=)(a\d+)\)$")
+_SEL = re.compile(r"^\((a\d+)\?(a\d+):(a\d+|0)\)$")
+_NOT = re.compile(r"^\(!(a\d+)\)$")
+_CONST = re.compile(r"^-?casadi_(inf|nan)$")
 
 
 def lane_helpers(lanes):
@@ -123,10 +127,12 @@ static inline kp_vec kp_vmax(kp_vec x, kp_vec y) {{ return kp_vsel((x > y) | (y 
 static inline kp_vec kp_vmin(kp_vec x, kp_vec y) {{ return kp_vsel((x < y) | (y != y), x, y); }}
 static inline kp_vec kp_vabs(kp_vec x) {{ return (kp_vec) ((kp_ivec) x & 0x7fffffffffffffffLL); }}
 static inline kp_vec kp_splat(double c) {{ kp_vec v; for (int l = 0; l < {lanes}; ++l) v[l] = c; return v; }}
+/* C's 1 or 0 of a comparison or a logical not, as doubles. */
+static inline kp_vec kp_vbool(kp_ivec m) {{ return (kp_vec) (m & (kp_ivec) kp_splat(1.0)); }}
 """
 
 
-def lane_source(function, lanes, name):
+def lane_source(function, lanes, name, lane_major_outputs=()):
     """C source of `function` evaluated for `lanes` independent inputs at once, or None.
 
     CasADi generates an SX function as straight-line code on scalar locals.
@@ -147,10 +153,14 @@ def lane_source(function, lanes, name):
     ...) of the same function's ordinary generated code, earlier in the
     same file.
 
+    Outputs listed in `lane_major_outputs` are written like the inputs
+    instead: element ``k`` of lane ``l`` at ``res[j * lanes][k * lanes + l]``.
+
     Returns None when the generated code has a statement this rewriting does
     not know (the caller then keeps the one-run path).
     """
     lanes = int(lanes)
+    lane_major = {int(j) for j in lane_major_outputs}
     code = _generate([function])
     start = code.find("static int casadi_f0(")
     if start < 0:
@@ -171,7 +181,10 @@ def lane_source(function, lanes, name):
         m = _STORE.match(line)
         if m:
             j, k, v = m.groups()
-            out.append(f"  {loop} res[{j} * {lanes} + l][{k}] = {v}[l];")
+            if int(j) in lane_major:
+                out.append(f"  *(kp_uvec*) (res[{j} * {lanes}] + {k} * {lanes}) = {v};")
+            else:
+                out.append(f"  {loop} res[{j} * {lanes} + l][{k}] = {v}[l];")
             continue
         m = _ASSIGN.match(line)
         if not m:
@@ -196,6 +209,18 @@ def lane_source(function, lanes, name):
         elif call2:
             f, x, y = call2.groups()
             out.append(f"  {target}=kp_v{f[1:]}({x},{y});")
+        elif _CMP.match(expr):
+            x, op, y = _CMP.match(expr).groups()
+            out.append(f"  {target}=kp_vbool({x}{op}{y});")
+        elif _SEL.match(expr):
+            # C takes the first branch for any nonzero condition, NaN included: so does != 0.
+            cnd, x, y = _SEL.match(expr).groups()
+            other = "kp_splat(0.)" if y == "0" else y
+            out.append(f"  {target}=kp_vsel({cnd}!=0,{x},{other});")
+        elif _NOT.match(expr):
+            out.append(f"  {target}=kp_vbool({_NOT.match(expr).group(1)}==0);")
+        elif _CONST.match(expr):
+            out.append(f"  {target}=kp_splat({expr});")
         else:
             scalar = _READ.sub(lambda r: f"in[{r.group(1)}][{r.group(2)} * {lanes} + l]", expr)
             scalar = _LOCAL.sub(lambda r: f"a{r.group(1)}[l]", scalar)

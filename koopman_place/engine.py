@@ -92,6 +92,14 @@ class TrainConfig:
     matching : {"nearest", "one-to-one"}
         How the reward matches target poles to DMD eigenvalues
         (:func:`~koopman_place.dmd.eigenvalue_error`); the paper's is "nearest".
+    score : {"compiled", "torch"}
+        Where the REINFORCE gradient is computed. "compiled" (default): the
+        compiled rollout accumulates each run's discounted score function
+        (:meth:`~koopman_place.simulator.FastSimulator.closed_loop_score`),
+        so the gradient needs no second pass over the runs. "torch": the
+        policy is evaluated again on the recorded runs in torch and
+        back-propagated by hand. Both compute the same gradient, equal to
+        rounding; "torch" is also used without a C compiler.
     """
 
     max_epochs: int = 10_000
@@ -108,10 +116,13 @@ class TrainConfig:
     max_cond: float = 1e8
     progress: object = None
     matching: str = "nearest"
+    score: str = "compiled"
 
     def __post_init__(self):
         if not isinstance(self.matching, str) or self.matching not in MATCHINGS:
             raise ValueError(f"matching must be one of {MATCHINGS}, got {self.matching!r}")
+        if not isinstance(self.score, str) or self.score not in ("compiled", "torch"):
+            raise ValueError(f"score must be 'compiled' or 'torch', got {self.score!r}")
         for name in ("max_epochs", "batch_size", "T", "delay", "eval_every", "patience",
                      "n_validation"):
             v = getattr(self, name)
@@ -377,6 +388,40 @@ def _policy_gradient_grads(layers, Y, U, rewards, sigma, discount):
     return loss, grads
 
 
+def _score_grads(layers, S, rewards):
+    """The REINFORCE loss and gradient from the compiled rollout's per-run scores.
+
+    Parameters
+    ----------
+    layers : list of (W, b)
+        Layers of the ``P`` policies (for their shapes).
+    S : torch.Tensor, shape (P, B, n_theta + 1)
+        :meth:`~koopman_place.simulator.FastSimulator.closed_loop_score` per
+        policy: the discounted score in the flattened parameters
+        (:func:`~koopman_place.nn.flatten_layers`), then the discounted sum
+        of log-densities.
+    rewards : torch.Tensor, shape (P, B)
+
+    Returns
+    -------
+    loss, grads :
+        As :func:`_policy_gradient_grads`: the loss is
+        ``-(1/B) sum_b (r_b - mean r) sum_t gamma^(T-2-t) log p_bt``, so its
+        gradient is the same weighted sum of the scores.
+    """
+    P, B = rewards.shape
+    adv = rewards - rewards.mean(dim=1, keepdim=True)
+    w = adv * (-1.0 / B)
+    loss = (w * S[..., -1]).sum(1)
+    flat = torch.einsum("pb,pbk->pk", w, S[..., :-1])
+    grads, k = [], 0
+    for W, b in layers:
+        nW, nb = W[0].numel(), b.shape[-1]
+        grads.append((flat[:, k:k + nW].reshape(W.shape), flat[:, k + nW:k + nW + nb]))
+        k += nW + nb
+    return loss, grads
+
+
 def train_policy_gradient(plant, policy, targets, seeds, config=None, callback=None):
     """Train a batch of policies by REINFORCE with early stopping.
 
@@ -472,6 +517,11 @@ class _TrainState:
         self.sigma_t = torch.as_tensor(self.sigma, dtype=torch.float64)
         self.discount = config.gamma ** torch.arange(T - 2, -1, -1, dtype=torch.float64)
         self.sim = fast_simulator(plant, policy.layer_sizes)
+        if config.score == "compiled":
+            scored = fast_simulator(plant, policy.layer_sizes, score=True)
+            self.score_sim = scored if scored.score else None
+        else:
+            self.score_sim = None
         self.train_rngs = run_rngs(seeds, "train")
         self.x0_val, self.ey_val, _ = _draw(plant, run_rngs(seeds, "validation"),
                                             config.n_validation, T)
@@ -516,15 +566,23 @@ class _TrainState:
         Pa = len(idx)
         layers, ok, backward = self.policy._training_layers()
         x0, ey, eu = _draw(self.plant, [self.train_rngs[p] for p in idx], B, T, self.sigma)
-        Y, U, _ = self.sim.closed_loop(x0, flatten_layers(layers), T, batch["pidx"], ey, eu)
+        theta = flatten_layers(layers)
+        if self.score_sim is not None:
+            Y, U, _, S = self.score_sim.closed_loop_score(x0, theta, T, cfg.gamma, self.sigma,
+                                                          batch["pidx"], ey, eu)
+        else:
+            Y, U, _ = self.sim.closed_loop(x0, theta, T, batch["pidx"], ey, eu)
         err = _errors(Y, batch["targets"], cfg.delay, cfg.matching)
         rewards = torch.from_numpy(-err.reshape(Pa, B))
 
         if not batch["all"]:
             layers = [(W[sel], b[sel]) for W, b in layers]
-        loss, grads = _policy_gradient_grads(
-            layers, torch.from_numpy(Y).view(Pa, B, T, -1),
-            torch.from_numpy(U).view(Pa, B, T - 1, -1), rewards, self.sigma_t, self.discount)
+        if self.score_sim is not None:
+            loss, grads = _score_grads(layers, torch.from_numpy(S).view(Pa, B, -1), rewards)
+        else:
+            loss, grads = _policy_gradient_grads(
+                layers, torch.from_numpy(Y).view(Pa, B, T, -1),
+                torch.from_numpy(U).view(Pa, B, T - 1, -1), rewards, self.sigma_t, self.discount)
         if not batch["all"]:
             grads = [(_scatter(dW, sel, P), _scatter(db, sel, P)) for dW, db in grads]
         self.opt.zero_grad()

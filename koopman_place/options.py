@@ -91,6 +91,10 @@ class DesignOptions:
     data_integrator : {"fast", "cvodes"}
         Integrator of the SL / SN identification data: the compiled RK4 path
         (our choice, decision D11) or the CVODES reference.
+    score : {"compiled", "torch"}
+        Where the REINFORCE gradient is computed (koopman, rl): accumulated
+        by the compiled rollout (default) or by a second pass in torch; the
+        same gradient to rounding (see :class:`koopman_place.engine.TrainConfig`).
     progress : bool or None
         Show a progress bar with an ETA during training; None (default):
         only when standard error is a terminal.
@@ -148,6 +152,7 @@ class DesignOptions:
     pathwise_patience: int = 100
     operating_point: object = None
     data_integrator: str = "fast"
+    score: str = "compiled"
     progress: object = None
     callback: object = None
 
@@ -226,6 +231,8 @@ class DesignOptions:
         if self.data_integrator not in ("fast", "cvodes"):
             raise ValueError(f"data_integrator must be 'fast' or 'cvodes', "
                              f"got {self.data_integrator!r}")
+        if self.score not in ("compiled", "torch"):
+            raise ValueError(f"score must be 'compiled' or 'torch', got {self.score!r}")
         if self.progress is not None and not isinstance(self.progress, (bool, np.bool_)):
             raise TypeError(f"progress must be a bool or None, got {type(self.progress).__name__}")
         if self.callback is not None and not callable(self.callback):
@@ -247,7 +254,7 @@ class DesignOptions:
                            gamma=self.gamma, sigma=self.sigma, T=self.T, delay=self.delay,
                            eval_every=self.eval_every, patience=self.patience,
                            n_validation=self.n_validation, max_cond=self.max_cond,
-                           progress=self.progress, matching=self.matching)
+                           progress=self.progress, matching=self.matching, score=self.score)
 
     def autoencoder_config(self, K):
         return AutoencoderConfig(K=K, hidden=self.hidden, horizon=self.horizon,

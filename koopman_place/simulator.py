@@ -224,6 +224,88 @@ int kp_closed_loop_lanes(casadi_int N, casadi_int T, const casadi_real* x0, cons
 }
 """
 
+_DRIVER_SCORE = r"""
+/* The closed loop of kp_closed_loop, KP_LANES runs at a time, that also accumulates each run's
+   discounted score: S (N, NTHETA + 1) with S[r, :NTHETA] = sum_t gamma^(T-2-t) dmean_t/dtheta^T
+   (eu_t / sigma^2) and S[r, NTHETA] = sum_t gamma^(T-2-t) log N(u_t; mean_t, sigma^2) up to its
+   constant. c = (gamma, 1/sigma^2 per input). The last group is padded with copies of its first
+   run. Non-finite states are reported as by kp_closed_loop_lanes. */
+int kp_closed_loop_score(casadi_int N, casadi_int T, const casadi_real* x0, const casadi_real* ey,
+                         const casadi_real* eu, const casadi_real* theta, const casadi_int* pidx,
+                         const casadi_real* c, casadi_real* X, casadi_real* Y, casadi_real* U,
+                         casadi_real* S, casadi_int* bad) {
+  enum { L = KP_LANES, NS = KP_NTHETA + 1 };
+  casadi_real xin[KP_NX * L], eyin[KP_NY * L], euin[KP_NU * L], cin[(KP_NU + 1) * L];
+  casadi_real pad_x[KP_NX], pad_y[KP_NY], pad_u[KP_NU];
+  casadi_real* thin = (casadi_real*) malloc(sizeof(casadi_real) * (KP_NTHETA + 2 * NS) * L);
+  if (!thin) return -1;
+  casadi_real* Sa = thin + KP_NTHETA * L;
+  casadi_real* Sb = Sa + NS * L;
+  for (int j = 0; j <= KP_NU; ++j) for (int l = 0; l < L; ++l) cin[j * L + l] = c[j];
+  const casadi_real* in[6] = {xin, eyin, euin, thin, Sa, cin};
+  casadi_real* res[4 * L];
+  casadi_int first[L];
+  int flag = 0;
+  for (casadi_int g = 0; g < N; g += L) {
+    int n_real = (int) (N - g < L ? N - g : L);
+    for (int l = 0; l < L; ++l) {
+      casadi_int r = g + (l < n_real ? l : 0);
+      if (l < n_real) memcpy(X + r * T * KP_NX, x0 + r * KP_NX, KP_NX * sizeof(casadi_real));
+      const casadi_real* th = theta + pidx[r] * KP_NTHETA;
+      for (int j = 0; j < KP_NTHETA; ++j) thin[j * L + l] = th[j];
+      first[l] = -1;
+    }
+    for (int j = 0; j < NS * L; ++j) Sa[j] = 0;
+    if (!ey) for (int j = 0; j < KP_NY * L; ++j) eyin[j] = 0;
+    if (!eu) for (int j = 0; j < KP_NU * L; ++j) euin[j] = 0;
+    casadi_real* Scur = Sa;
+    casadi_real* Snext = Sb;
+    int any_bad = 0;
+    for (casadi_int t = 0; t + 1 < T; ++t) {
+      for (int l = 0; l < L; ++l) {
+        int real = l < n_real;
+        casadi_int r = g + (real ? l : 0);
+        casadi_real* Xr = X + r * T * KP_NX;
+        const casadi_real* xt = Xr + t * KP_NX;
+        for (int j = 0; j < KP_NX; ++j) xin[j * L + l] = xt[j];
+        if (ey) { const casadi_real* e = ey + (r * T + t) * KP_NY;
+                  for (int j = 0; j < KP_NY; ++j) eyin[j * L + l] = e[j]; }
+        if (eu) { const casadi_real* e = eu + (r * (T - 1) + t) * KP_NU;
+                  for (int j = 0; j < KP_NU; ++j) euin[j * L + l] = e[j]; }
+        res[l] = real ? Xr + (t + 1) * KP_NX : pad_x;
+        res[L + l] = real ? Y + (r * T + t) * KP_NY : pad_y;
+        res[2 * L + l] = real ? U + (r * (T - 1) + t) * KP_NU : pad_u;
+      }
+      in[4] = Scur;
+      res[3 * L] = Snext;
+      cl_score_lanes(in, res);
+      casadi_real* sw = Scur; Scur = Snext; Snext = sw;
+      for (int l = 0; l < n_real; ++l)
+        if (first[l] < 0 && !kp_finite(res[l])) { first[l] = t; any_bad = 1; }
+    }
+    if (any_bad) {
+      free(thin);
+      for (int l = 0; l < n_real; ++l)
+        if (first[l] >= 0) { bad[0] = g + l; bad[1] = first[l]; return KP_NONFINITE; }
+    }
+    for (int l = 0; l < n_real; ++l)
+      for (int j = 0; j < NS; ++j) S[(g + l) * NS + j] = Scur[j * L + l];
+  }
+  free(thin);
+  kp_mem m; kp_work_fun works[1] = {meas_work};
+  if (kp_alloc(&m, works, 1)) return -1;
+  for (casadi_int r = 0; r < N && !flag; ++r) {
+    m.arg[0] = X + (r * T + T - 1) * KP_NX;
+    m.arg[1] = ey ? ey + (r * T + T - 1) * KP_NY : kp_zeros;
+    m.res[0] = Y + (r * T + T - 1) * KP_NY;
+    flag = meas(m.arg, m.res, m.iw, m.w, 0);
+  }
+  kp_free(&m);
+  return flag;
+}
+"""
+
+
 #: Runs advanced together by the compiled closed loop (0 or 1: one run at a time).
 LANES = 8
 
@@ -245,6 +327,11 @@ class FastSimulator:
         default; 1 advances one run at a time). The numbers are bitwise the
         same for every value; more lanes hide the latency of each step's
         chain of operations (see :func:`koopman_place._compiled.lane_source`).
+    score : bool, default False
+        Also compile :meth:`closed_loop_score`, the closed loop that
+        accumulates each run's discounted score function (the REINFORCE
+        gradient's per-run factor). Needs a C compiler and ``lanes > 1``;
+        :attr:`score` says whether it is available.
 
     Raises
     ------
@@ -267,7 +354,7 @@ class FastSimulator:
     (1, 10, 2)
     """
 
-    def __init__(self, plant, layer_sizes=None, substeps=None, lanes=None):
+    def __init__(self, plant, layer_sizes=None, substeps=None, lanes=None, score=False):
         lanes = LANES if lanes is None else int(lanes)
         self.plant = plant
         self.substeps = plant.rk4_substeps if substeps is None else int(substeps)
@@ -298,15 +385,36 @@ class FastSimulator:
                    f"#define KP_NTHETA {max(self.n_theta, 1)}\n#define KP_MAXDIM {max(n, D, J)}\n")
         driver = defines + _DRIVER + (_DRIVER_CLOSED if self.layer_sizes else "")
         self.lanes = 1
+        self.score = False
         if self.layer_sizes and lanes > 1:
             lane_code = _compiled.lane_source(functions[-1], lanes, "cl_step_lanes")
             if lane_code is not None:
                 self.lanes = int(lanes)
-                driver += (f"#define KP_LANES {self.lanes}\n" + _compiled.lane_helpers(self.lanes) + lane_code
-                           + _DRIVER_LANES)
+                driver += (f"#define KP_LANES {self.lanes}\n" + _compiled.lane_helpers(self.lanes)
+                           + lane_code + _DRIVER_LANES)
+                if score:
+                    score_code = _compiled.lane_source(
+                        self._score_function(x, ey, eu, theta, y, u_cl, x_next), lanes,
+                        "cl_score_lanes", lane_major_outputs=(3,))
+                    if score_code is not None:
+                        self.score = True
+                        driver += score_code + _DRIVER_SCORE
         self._lib = _compiled.build_library(functions, driver)
         self.backend = "compiled" if self._lib is not None else "casadi-vm"
         self._maps = {}
+
+    def _score_function(self, x, ey, eu, theta, y, u_cl, x_next):
+        """``(x, ey, eu, theta, S, c) -> (x_next, y, u, S_next)`` of :meth:`closed_loop_score`."""
+        J = self.plant.n_inputs
+        S = ca.SX.sym("S", self.n_theta + 1)
+        c = ca.SX.sym("c", J + 1)
+        # The derivative of ReLU at 0 is torch's 0 (CasADi's fmax would give 0.5).
+        mean = mlp_casadi(theta, self.layer_sizes, y, relu=lambda h: ca.if_else(h > 0, h, 0))
+        weight = eu * c[1:]
+        score = ca.jtimes(mean, theta, weight, True)
+        logp = -0.5 * ca.dot(eu * eu, c[1:])
+        S_next = c[0] * S + ca.vertcat(score, logp)
+        return ca.Function("cl_score", [x, ey, eu, theta, S, c], [x_next, y, u_cl, S_next])
 
     def __repr__(self):
         return (f"FastSimulator(plant={self.plant.name!r}, layer_sizes={self.layer_sizes}, "
@@ -455,6 +563,67 @@ class FastSimulator:
             c(bad, (2,), "bad", np.int64)), "closed loop", bad)
         return Y, U, X
 
+    def closed_loop_score(self, x0, theta, T, gamma, sigma, policy_index=None, ey=None, eu=None):
+        """:meth:`closed_loop` that also returns each run's discounted score function.
+
+        With exploration noise ``eu`` (``u_t = mean_theta(y_t) + eu_t``),
+        ``S[r, :n_theta] = sum_t gamma^(T-2-t) (d mean_theta(y_t) / d theta)^T
+        (eu_t / sigma^2)``, the gradient of ``sum_t gamma^(T-2-t) log N(u_t;
+        mean_theta(y_t), sigma^2)`` with ``u_t`` held fixed, and
+        ``S[r, n_theta]`` is that sum of log-densities (without their
+        constant). The REINFORCE gradient of a batch is then a weighted sum
+        of the rows of S, with no second pass over the runs. The ReLU
+        derivative at 0 is 0, as in torch.
+
+        Parameters
+        ----------
+        x0, theta, T, policy_index, ey, eu :
+            As :meth:`closed_loop`.
+        gamma : float
+            Discount factor.
+        sigma : float or array_like, shape (J,)
+            Exploration standard deviation per input.
+
+        Returns
+        -------
+        Y, U, X :
+            As :meth:`closed_loop`, bitwise.
+        S : numpy.ndarray, shape (N, n_theta + 1)
+        """
+        if not self.score:
+            raise RuntimeError("this FastSimulator has no compiled score (build it with score=True "
+                               "and a C compiler)")
+        p = self.plant
+        n, D, J = p.n_states, p.n_outputs, p.n_inputs
+        x0 = np.ascontiguousarray(x0, dtype=np.float64)
+        theta = np.ascontiguousarray(theta, dtype=np.float64)
+        N = x0.shape[0]
+        if theta.ndim != 2 or theta.shape[1] != self.n_theta:
+            raise ValueError(f"theta must have shape (P, {self.n_theta}), got {theta.shape}")
+        if policy_index is None:
+            policy_index = np.zeros(N, dtype=np.int64)
+        policy_index = np.ascontiguousarray(policy_index, dtype=np.int64)
+        if policy_index.shape != (N,) or (N and (policy_index.min() < 0 or policy_index.max() >= theta.shape[0])):
+            raise ValueError(f"policy_index must have shape ({N},) with values in [0, {theta.shape[0]})")
+        sigma = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (J,))
+        c_arr = np.ascontiguousarray(np.concatenate([[float(gamma)], 1.0 / sigma ** 2]))
+        ey = None if ey is None else np.ascontiguousarray(ey, dtype=np.float64)
+        eu = None if eu is None else np.ascontiguousarray(eu, dtype=np.float64)
+        X = np.empty((N, T, n))
+        Y = np.empty((N, T, D))
+        U = np.empty((N, T - 1, J))
+        S = np.empty((N, self.n_theta + 1))
+        c = _compiled.as_c
+        bad = np.zeros(2, dtype=np.int64)
+        self._check(self._lib.kp_closed_loop_score(
+            _ll(N), _ll(T), c(x0, (N, n), "x0"),
+            None if ey is None else c(ey, (N, T, D), "ey"),
+            None if eu is None else c(eu, (N, T - 1, J), "eu"),
+            c(theta, theta.shape, "theta"), c(policy_index, (N,), "policy_index", np.int64),
+            c(c_arr, (J + 1,), "c"), c(X, X.shape, "X"), c(Y, Y.shape, "Y"), c(U, U.shape, "U"),
+            c(S, S.shape, "S"), c(bad, (2,), "bad", np.int64)), "closed loop", bad)
+        return Y, U, X, S
+
     def _closed_loop_vm(self, x0, theta, T, pidx, ey, eu, X, Y, U):
         N = x0.shape[0]
         f = self._mapped("cl_step", N)
@@ -477,7 +646,7 @@ def _ll(v):
     return ctypes.c_longlong(int(v))
 
 
-def fast_simulator(plant, layer_sizes=None, substeps=None):
+def fast_simulator(plant, layer_sizes=None, substeps=None, score=False):
     """A cached :class:`FastSimulator` for `plant` (one per layer layout and substep count).
 
     The cache lives on the plant object, so it is freed with the plant (a
@@ -485,7 +654,8 @@ def fast_simulator(plant, layer_sizes=None, substeps=None):
     simulators, which refer back to it).
     """
     per_plant = plant.__dict__.setdefault("_koopman_place_simulators", {})
-    key = (None if layer_sizes is None else tuple(int(s) for s in layer_sizes), substeps)
+    key = (None if layer_sizes is None else tuple(int(s) for s in layer_sizes), substeps,
+           bool(score))
     if key not in per_plant:
-        per_plant[key] = FastSimulator(plant, layer_sizes, substeps)
+        per_plant[key] = FastSimulator(plant, layer_sizes, substeps, score=bool(score))
     return per_plant[key]

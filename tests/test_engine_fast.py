@@ -145,3 +145,58 @@ def test_progress_false_is_silent(capsys):
                       progress=False)
     train_policy_gradient(plant, policy, VDP_POLES, [0], cfg)
     assert capsys.readouterr().err == ""
+
+
+@pytest.mark.parametrize("name", ["vanderpol", "rossler"])
+@pytest.mark.parametrize("sizes", [(8, 2), (8,)], ids=["rl", "koopman-like"])
+def test_compiled_score_gradient_is_autograd(name, sizes):
+    """The rollout's accumulated score gives the REINFORCE loss and gradient of autograd."""
+    from koopman_place.engine import _score_grads
+    from koopman_place.nn import flatten_layers
+    from koopman_place.simulator import FastSimulator
+    plant = systems.SYSTEMS[name]()
+    D, J = plant.n_outputs, plant.n_inputs
+    P, B, T = 3, 5, 80
+    layers = [(W.detach(), b.detach()) for W, b in mlp_init((D, *sizes, J), range(P))]
+    sim = FastSimulator(plant, (D, *sizes, J), score=True)
+    if not sim.score:
+        pytest.skip("no C compiler")
+    rng = np.random.default_rng(4)
+    sigma = np.full(J, 0.8)
+    x0 = plant.sample_initial_states(P * B, rng)
+    ey = plant.measurement_noise(rng, P * B, T)
+    eu = sigma * rng.standard_normal((P * B, T - 1, J))
+    pidx = np.repeat(np.arange(P), B)
+    Y, U, X, S = sim.closed_loop_score(x0, flatten_layers(layers), T, 0.99, sigma, pidx, ey, eu)
+    # The rollout itself is bitwise that of the plain closed loop.
+    for a, b in zip((Y, U, X), sim.closed_loop(x0, flatten_layers(layers), T, pidx, ey, eu)):
+        np.testing.assert_array_equal(a, b)
+    r = torch.from_numpy(rng.standard_normal((P, B)))
+    leaves = [(W.clone().requires_grad_(), b.clone().requires_grad_()) for W, b in layers]
+    loss_ref = policy_gradient_loss(leaves, torch.from_numpy(Y).view(P, B, T, D),
+                                    torch.from_numpy(U).view(P, B, T - 1, J), r,
+                                    torch.from_numpy(sigma), 0.99)
+    ref = torch.autograd.grad(loss_ref.sum(), [t for layer in leaves for t in layer])
+    loss, grads = _score_grads(layers, torch.from_numpy(S).view(P, B, -1), r)
+    torch.testing.assert_close(loss, loss_ref.detach(), rtol=1e-12, atol=1e-14)
+    scale = max(float(g.abs().max()) for g in ref)
+    for g_ref, g in zip(ref, [t for layer in grads for t in layer]):
+        assert g.shape == g_ref.shape
+        torch.testing.assert_close(g, g_ref, rtol=0, atol=1e-12 * scale)
+
+
+def test_compiled_and_torch_score_train_alike():
+    """The two gradient paths are the same algorithm: a short training ends at the same numbers."""
+    plant = systems.vanderpol()
+    out = {}
+    for score in ("compiled", "torch"):
+        policy = _koopman(2)
+        cfg = TrainConfig(max_epochs=40, eval_every=10, T=60, n_validation=4, score=score,
+                          progress=False)
+        res = train_policy_gradient(plant, policy, VDP_POLES, [0, 1], cfg)
+        out[score] = (np.array([r.best_validation_error for r in res]),
+                      np.concatenate([p.detach().numpy().ravel() for p in policy.params.values()]))
+    np.testing.assert_allclose(out["compiled"][0], out["torch"][0], rtol=1e-8)
+    np.testing.assert_allclose(out["compiled"][1], out["torch"][1], rtol=1e-7, atol=1e-9)
+    with pytest.raises(ValueError, match="score"):
+        TrainConfig(score="autograd")
