@@ -111,6 +111,78 @@ def flatten_layers_torch(layers):
     return torch.cat(parts, dim=1).to(torch.float64)
 
 
+_DRIVER_LANES = r"""
+/* kp_closed_loop_adjoint, KP_LANES runs at a time (cl_vjp_lanes); the last group is padded with
+   copies of its first run, whose results are dropped. Each run's parameter gradient is summed over
+   time in its lane, then added to its policy's (the one-run driver adds step by step: the two
+   agree to rounding). */
+int kp_closed_loop_adjoint_lanes(casadi_int N, casadi_int T, const casadi_real* X,
+                                 const casadi_real* ey, const casadi_real* theta,
+                                 const casadi_int* pidx, const casadi_real* gY,
+                                 const casadi_real* gU, casadi_real* gtheta, casadi_real* gx0) {
+  enum { L = KP_LANES };
+  kp_mem m; kp_work_fun works[1] = {meas_vjp_work};
+  if (kp_alloc(&m, works, 1)) return -1;
+  casadi_real xin[KP_NX * L], eyin[KP_NY * L], gyin[KP_NY * L], guin[KP_NU * L];
+  casadi_real lam_a[KP_NX * L], lam_b[KP_NX * L], lam1[KP_NX];
+  casadi_real* buf = (casadi_real*) malloc(sizeof(casadi_real) * 3 * KP_NTHETA * L);
+  if (!buf) { kp_free(&m); return -1; }
+  casadi_real* thin = buf;
+  casadi_real* gth = buf + KP_NTHETA * L;
+  casadi_real* acc = buf + 2 * KP_NTHETA * L;
+  const casadi_real* in[6] = {xin, eyin, thin, lam_a, gyin, guin};
+  casadi_real* res[2 * L];
+  int flag = 0;
+  if (!ey) for (int j = 0; j < KP_NY * L; ++j) eyin[j] = 0;
+  if (!gU) for (int j = 0; j < KP_NU * L; ++j) guin[j] = 0;
+  for (casadi_int g = 0; g < N && !flag; g += L) {
+    int n_real = (int) (N - g < L ? N - g : L);
+    for (int l = 0; l < L && !flag; ++l) {
+      casadi_int r = g + (l < n_real ? l : 0);
+      const casadi_real* th = theta + pidx[r] * KP_NTHETA;
+      for (int j = 0; j < KP_NTHETA; ++j) { thin[j * L + l] = th[j]; acc[j * L + l] = 0; }
+      m.arg[0] = X + (r * T + T - 1) * KP_NX;
+      m.arg[1] = ey ? ey + (r * T + T - 1) * KP_NY : kp_zeros;
+      m.arg[2] = gY + (r * T + T - 1) * KP_NY;
+      m.res[0] = lam1;
+      flag = meas_vjp(m.arg, m.res, m.iw, m.w, 0);
+      for (int j = 0; j < KP_NX; ++j) lam_a[j * L + l] = lam1[j];
+    }
+    casadi_real* lam = lam_a;
+    casadi_real* lam_new = lam_b;
+    for (casadi_int t = T - 2; t >= 0 && !flag; --t) {
+      for (int l = 0; l < L; ++l) {
+        casadi_int r = g + (l < n_real ? l : 0);
+        const casadi_real* xt = X + (r * T + t) * KP_NX;
+        for (int j = 0; j < KP_NX; ++j) xin[j * L + l] = xt[j];
+        if (ey) { const casadi_real* e = ey + (r * T + t) * KP_NY;
+                  for (int j = 0; j < KP_NY; ++j) eyin[j * L + l] = e[j]; }
+        const casadi_real* gy = gY + (r * T + t) * KP_NY;
+        for (int j = 0; j < KP_NY; ++j) gyin[j * L + l] = gy[j];
+        if (gU) { const casadi_real* gu = gU + (r * (T - 1) + t) * KP_NU;
+                  for (int j = 0; j < KP_NU; ++j) guin[j * L + l] = gu[j]; }
+      }
+      in[3] = lam;
+      res[0] = lam_new;
+      res[L] = gth;
+      cl_vjp_lanes(in, res);
+      for (int j = 0; j < KP_NTHETA * L; ++j) acc[j] += gth[j];
+      casadi_real* sw = lam; lam = lam_new; lam_new = sw;
+    }
+    for (int l = 0; l < n_real; ++l) {
+      casadi_int r = g + l;
+      casadi_real* G = gtheta + pidx[r] * KP_NTHETA;
+      for (int j = 0; j < KP_NTHETA; ++j) G[j] += acc[j * L + l];
+      for (int j = 0; j < KP_NX; ++j) gx0[r * KP_NX + j] = lam[j * L + l];
+    }
+  }
+  free(buf);
+  kp_free(&m);
+  return flag;
+}
+"""
+
+
 def _relu_if_else(h):
     return ca.vertcat(*[ca.if_else(h[i] > 0, h[i], 0) for i in range(h.size1())])
 
@@ -125,6 +197,11 @@ class AdjointSimulator:
         Widths ``(D, hidden..., J)`` of the ReLU policy in the loop.
     substeps : int, optional
         RK4 steps per sample time; ``plant.rk4_substeps`` by default.
+    lanes : int, optional
+        Runs the compiled adjoint advances together
+        (:data:`koopman_place.simulator.LANES` by default; 1: one at a time).
+        Each run's gradient is then summed in its lane before it is added
+        to its policy's, which agrees with one run at a time to rounding.
 
     Notes
     -----
@@ -149,7 +226,7 @@ class AdjointSimulator:
     ((1, 17), (1, 2))
     """
 
-    def __init__(self, plant, layer_sizes, substeps=None):
+    def __init__(self, plant, layer_sizes, substeps=None, lanes=None):
         self.fast = fast_simulator(plant, layer_sizes, substeps)
         self.plant = plant
         self.layer_sizes = self.fast.layer_sizes
@@ -172,7 +249,18 @@ class AdjointSimulator:
         self._functions = {"cl_vjp": cl_vjp, "meas_vjp": meas_vjp}
         defines = (f"#define KP_NX {n}\n#define KP_NY {D}\n#define KP_NU {J}\n"
                    f"#define KP_NTHETA {self.n_theta}\n#define KP_MAXDIM {max(n, D, J)}\n")
-        self._lib = _compiled.build_library([cl_vjp, meas_vjp], defines + _DRIVER)
+        driver = defines + _DRIVER
+        self.lanes = 1
+        if lanes is None:
+            from .simulator import LANES as lanes
+        if int(lanes) > 1:
+            lane_code = _compiled.lane_source(cl_vjp, lanes, "cl_vjp_lanes",
+                                              lane_major_outputs=(0, 1))
+            if lane_code is not None:
+                self.lanes = int(lanes)
+                driver += (f"#define KP_LANES {self.lanes}\n" + _compiled.lane_helpers(self.lanes)
+                           + lane_code + _DRIVER_LANES)
+        self._lib = _compiled.build_library([cl_vjp, meas_vjp], driver)
         self.backend = "compiled" if self._lib is not None else "casadi-vm"
         self._maps = {}
 
@@ -226,7 +314,9 @@ class AdjointSimulator:
         if self._lib is None:
             return self._backward_vm(X, theta, gY, gU, pidx, ey, gtheta, gx0)
         c = _compiled.as_c
-        flag = self._lib.kp_closed_loop_adjoint(
+        driver = (self._lib.kp_closed_loop_adjoint_lanes if self.lanes > 1
+                  else self._lib.kp_closed_loop_adjoint)
+        flag = driver(
             ctypes.c_longlong(N), ctypes.c_longlong(T), c(X, (N, T, n), "X"),
             None if ey is None else c(ey, (N, T, D), "ey"), c(theta, theta.shape, "theta"),
             c(pidx, (N,), "policy_index", np.int64), c(gY, (N, T, D), "gY"),

@@ -319,3 +319,26 @@ def test_one_to_one_beyond_enumeration_uses_optimal_assignment():
     np.testing.assert_allclose(err.detach().numpy(), brute, rtol=0, atol=1e-10)
     err.sum().backward()
     assert torch.isfinite(Y.grad).all()
+
+
+@pytest.mark.parametrize("N", [3, 8, 13])
+def test_adjoint_lanes_match_one_run_at_a_time(N):
+    """The lane adjoint sums each run's gradient in its lane: equal to rounding, any N."""
+    from koopman_place.nn import flatten_layers, mlp_init
+    from koopman_place.pathwise import AdjointSimulator
+    plant = systems.vanderpol()
+    sizes = (2, 8, 2, 1)
+    one, many = AdjointSimulator(plant, sizes, lanes=1), AdjointSimulator(plant, sizes, lanes=4)
+    if many.lanes == 1:
+        pytest.skip("no C compiler")
+    rng = np.random.default_rng(N)
+    theta = flatten_layers(mlp_init(sizes, [0, 1]))
+    pidx = rng.integers(0, 2, N)
+    x0 = plant.sample_initial_states(N, rng)
+    ey = plant.measurement_noise(rng, N, 50)
+    Y, U, X = one.forward(x0, theta, 50, pidx, ey)
+    gY, gU = rng.standard_normal(Y.shape), rng.standard_normal(U.shape)
+    for a, b in zip(one.backward(X, theta, gY, gU, pidx, ey), many.backward(X, theta, gY, gU, pidx, ey)):
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12 * np.abs(a).max())
+    for a, b in zip(one.backward(X, theta, gY, None, pidx, None), many.backward(X, theta, gY, None, pidx, None)):
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12 * np.abs(a).max())
