@@ -144,6 +144,9 @@ def build_parser():
     t.add_argument("--multi-input", metavar="DIR3", dest="multi",
                    help="RESULTS.md: add the multi-input table from the results in DIR3 "
                         "(profile multi)")
+    t.add_argument("--previous", metavar="DIR4",
+                   help="RESULTS.md: compare Table 1 with an earlier sweep of the same protocol "
+                        "in DIR4 (cells that moved beyond 2 standard errors)")
     t.add_argument("--discussion", metavar="FILE",
                    help="human-written discussion copied into RESULTS.md (default: "
                         "DIR/discussion.md, if it exists)")
@@ -262,16 +265,17 @@ def _table(args):
                f"{shlex.quote(args.results_md)}"
                + (f" --one-to-one {shlex.quote(args.one_to_one)}" if args.one_to_one else "")
                + (f" --multi-input {shlex.quote(args.multi)}" if args.multi else "")
+               + (f" --previous {shlex.quote(args.previous)}" if args.previous else "")
                + (f" --discussion {shlex.quote(args.discussion)}" if args.discussion else "")
                + (f" --profile {shlex.quote(args.profile)}" if args.profile else ""))
-        for extra in (args.one_to_one, args.multi):
+        for extra in (args.one_to_one, args.multi, args.previous):
             if extra is not None and not os.path.isdir(os.path.join(extra, "runs")):
                 print(f"koopman-place: error: {extra} holds no results (no runs/ folder)",
                       file=sys.stderr)
                 return 2
         _write(args.results_md, results_report.results_markdown(
             args.dir, discussion=args.discussion, command=cmd, profile=args.profile,
-            one_to_one=args.one_to_one, multi=args.multi))
+            one_to_one=args.one_to_one, multi=args.multi, previous=args.previous))
     return 0
 
 

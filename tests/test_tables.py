@@ -143,3 +143,21 @@ def test_results_markdown_reads_the_discussion_from_its_own_file(tmp_path):
     other.write_text("Written elsewhere.")
     assert "Written elsewhere." in results_report.results_markdown(str(out), discussion=str(other))
     assert os.path.exists(out / "discussion.md")
+
+
+def test_compare_sweeps_finds_the_cells_that_moved():
+    from koopman_place.experiments import analysis
+    rng = np.random.default_rng(0)
+    base = {"koopman": 0.01 + 0.001 * rng.standard_normal(10),
+            "sl": 0.05 + 0.001 * rng.standard_normal(10)}
+    moved = {"koopman": base["koopman"] + 0.0001, "sl": base["sl"] + 0.02}   # sl: far beyond
+    old = tables.table_rows(_records(base), paper=False)
+    new = tables.table_rows(_records(moved), paper=False)
+    res = analysis.compare_sweeps(old, new, ["koopman", "sl"])
+    assert res["n"] == 2
+    assert [(e[1], round(e[3] - e[2], 6)) for e in res["beyond"]] == [("sl", 0.02)]
+    (label, m, mo, mn, z), = res["within"]
+    assert m == "koopman" and abs(z - 0.0001 / np.hypot(*[
+        np.std(v, ddof=1) / np.sqrt(10) for v in (base["koopman"], moved["koopman"])])) < 1e-9
+    text = "\n".join(analysis.compare_lines(res))
+    assert "Beyond 2 combined standard errors: 1" in text and "SL" in text

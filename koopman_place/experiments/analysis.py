@@ -10,7 +10,8 @@ import numpy as np
 from .tables import METHOD_LABELS, SYSTEM_LABELS, _record_tkey
 
 __all__ = ["versus", "versus_lines", "seed_robustness", "seed_robustness_lines",
-           "degenerate_summary", "degenerate_lines", "bold_count"]
+           "degenerate_summary", "degenerate_lines", "bold_count", "compare_sweeps",
+           "compare_lines"]
 
 
 def _label(m):
@@ -154,4 +155,67 @@ def degenerate_lines(summary, methods):
             n, c, sat = summary[(s, m)]
             cells.append(f"{100 * c / n:.0f}% / {100 * sat / n:.0f}%")
         L.append(f"| {SYSTEM_LABELS.get(s, s)} | " + " | ".join(cells) + " |")
+    return L
+
+
+def compare_sweeps(old_rows, new_rows, methods, bold_method="koopman"):
+    """Cells of `methods` that moved between two sweeps of the same protocol.
+
+    Parameters
+    ----------
+    old_rows, new_rows : list of Row
+        :func:`~koopman_place.experiments.tables.table_rows` of the two sweeps.
+    methods : sequence of str
+        Methods to compare (those with results in both).
+    bold_method : str
+        The method whose bold status is tracked.
+
+    Returns
+    -------
+    dict
+        ``n`` (cells with both), ``beyond`` and ``within``: lists of
+        ``(row label, method, old mean, new mean, z)`` for cells whose mean
+        changed, by more or less than 2 combined standard errors
+        (``z = (new - old) / sqrt(se_old^2 + se_new^2)``); ``bold_lost`` and
+        ``bold_gained``: row labels where `bold_method` lost or gained bold.
+    """
+    old = {(r.system,) + (r.abs_lambda, r.arg_lambda) + tuple(r.more): r for r in old_rows}
+    out = {"n": 0, "beyond": [], "within": [], "bold_lost": [], "bold_gained": [],
+           "methods": list(methods), "bold_method": bold_method}
+    for r in new_rows:
+        o = old.get((r.system,) + (r.abs_lambda, r.arg_lambda) + tuple(r.more))
+        if o is None:
+            continue
+        for m in methods:
+            cn, co = r.cells.get(m), o.cells.get(m)
+            if cn is None or co is None or not cn.n or not co.n:
+                continue
+            out["n"] += 1
+            se = np.hypot(np.nan_to_num(cn.se), np.nan_to_num(co.se))
+            z = (cn.mean - co.mean) / se if se > 0 else (0.0 if cn.mean == co.mean else np.inf)
+            entry = (_row_label(r), m, co.mean, cn.mean, z)
+            if abs(z) > 2:
+                out["beyond"].append(entry)
+            elif cn.mean != co.mean:
+                out["within"].append(entry)
+            if m == bold_method and co.bold != cn.bold:
+                out["bold_lost" if co.bold else "bold_gained"].append(_row_label(r))
+    return out
+
+
+def compare_lines(result, old_label="the previous sweep"):
+    """Markdown lines of :func:`compare_sweeps`."""
+    b = _label(result["bold_method"])
+    L = [f"- Cells compared with {old_label}: {result['n']} "
+         f"({', '.join(_label(m) for m in result['methods'])}).",
+         f"- **Beyond 2 combined standard errors: {len(result['beyond'])}**"
+         + (":" if result["beyond"] else "."),]
+    for label, m, mo, mn, z in sorted(result["beyond"], key=lambda e: -abs(e[4])):
+        zt = "inf" if not np.isfinite(z) else f"{z:+.1f}"
+        L.append(f"  - {label}, {_label(m)}: {mo:.4f} -> {mn:.4f} (z = {zt})")
+    L.append(f"- Within 2 standard errors but changed: {len(result['within'])}.")
+    L.append(f"- {b} lost bold in {len(result['bold_lost'])} rows"
+             + (f" ({'; '.join(result['bold_lost'])})" if result["bold_lost"] else "")
+             + f", gained it in {len(result['bold_gained'])}"
+             + (f" ({'; '.join(result['bold_gained'])})" if result["bold_gained"] else "") + ".")
     return L

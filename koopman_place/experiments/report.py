@@ -134,7 +134,7 @@ def _failed_lines(failed):
 
 
 def results_markdown(out, *, discussion=None, command=None, profile=None, alpha=0.05,
-                     one_to_one=None, multi=None):
+                     one_to_one=None, multi=None, previous=None):
     """The full RESULTS.md document for a results folder, as a string.
 
     Everything in it is generated from the stored results and the sweep
@@ -157,6 +157,9 @@ def results_markdown(out, *, discussion=None, command=None, profile=None, alpha=
         metric (profile ``paper-one-to-one``): Table 2.
     multi : str, optional
         Results folder of the multi-input sweep (profile ``multi``).
+    previous : str, optional
+        Results folder of an earlier sweep of the same protocol: a section
+        lists the Table 1 cells that moved beyond 2 combined standard errors.
     """
     records = read_records(out)
     manifest = read_manifest(out)
@@ -261,6 +264,22 @@ def results_markdown(out, *, discussion=None, command=None, profile=None, alpha=
         if mb3 and any(r.cells["pathwise"].n for r in mb3):
             L.append("### Multi-input, model-based learners\n")
             L.append(format_markdown(mb3, paper=False, heading_level=4, legend=False))
+
+    if previous is not None:
+        old_records = read_records(previous)
+        old_rows = table_rows(old_records, alpha=alpha, paper=False,
+                              methods=METHOD_ORDER + ("pathwise", "rl-pathwise"))
+        new_rows = table_rows(records, alpha=alpha, profile=profile, paper=False,
+                              methods=METHOD_ORDER + ("pathwise", "rl-pathwise"))
+        commits = sorted({str(r.get("git_commit"))[:7] for r in old_records
+                          if r.get("status") == "ok" and r.get("git_commit")})
+        label = f"`{previous}`" + (f" (commit {', '.join(commits)})" if commits else "")
+        L.append("## Table 1 against the previous sweep\n")
+        L.append(f"The same protocol, run earlier ({label}); a cell moves beyond noise when its "
+                 f"mean changes by more than 2 combined standard errors.\n")
+        L += analysis.compare_lines(analysis.compare_sweeps(
+            old_rows, new_rows, METHOD_ORDER + ("pathwise", "rl-pathwise")), label)
+        L.append("")
 
     L += _failed_lines(failed)
 
