@@ -245,7 +245,8 @@ def _pathwise_config(options):
                           lr=options.pathwise_lr, T=options.T, delay=options.delay,
                           eval_every=options.pathwise_eval_every,
                           patience=options.pathwise_patience, n_validation=options.n_validation,
-                          matching=options.matching)
+                          matching=options.matching, backtrack=options.pathwise_backtrack,
+                          lr_decay=options.pathwise_lr_decay)
 
 
 def _result_info(res, seed, wall, n_jobs):

@@ -85,6 +85,12 @@ class DesignOptions:
     pathwise_eval_every, pathwise_patience : int
         Validation interval and patience of the pathwise methods, in steps
         (our choice: 5 and 100).
+    pathwise_backtrack : float or None
+        Pathwise methods: a validation error above this multiple of the best
+        so far returns the policy to its best parameters with its learning
+        rate times `pathwise_lr_decay` (decision D15 of the README). None: never.
+    pathwise_lr_decay : float
+        Learning-rate factor of a backtrack, in (0, 1].
     operating_point : None, str or (array_like, array_like)
         Linearisation design only: ``(x_e, u_e)``, a rule (``"auto"``,
         ``"origin"``, ``"natural"``), or None for decision D9 of the README.
@@ -146,6 +152,8 @@ class DesignOptions:
     pathwise_steps: int = 600
     pathwise_eval_every: int = 5
     pathwise_patience: int = 100
+    pathwise_backtrack: object = None
+    pathwise_lr_decay: float = 0.5
     operating_point: object = None
     data_integrator: str = "fast"
     progress: object = None
@@ -223,6 +231,14 @@ class DesignOptions:
                                         f"got {v!r}") from None
                     if not np.all(np.isfinite(a)):
                         raise ValueError(f"operating_point {part} must be finite, got {v!r}")
+        if self.pathwise_backtrack is not None:
+            self.pathwise_backtrack = _check_real(self.pathwise_backtrack, "pathwise_backtrack")
+            if self.pathwise_backtrack < 1:
+                raise ValueError(f"pathwise_backtrack must be at least 1 (a ratio to the best "
+                                 f"validation error) or None, got {self.pathwise_backtrack}")
+        self.pathwise_lr_decay = _check_real(self.pathwise_lr_decay, "pathwise_lr_decay")
+        if not 0 < self.pathwise_lr_decay <= 1:
+            raise ValueError(f"pathwise_lr_decay must lie in (0, 1], got {self.pathwise_lr_decay}")
         if self.data_integrator not in ("fast", "cvodes"):
             raise ValueError(f"data_integrator must be 'fast' or 'cvodes', "
                              f"got {self.data_integrator!r}")

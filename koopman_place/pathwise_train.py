@@ -52,6 +52,13 @@ class PathwiseConfig:
     matching : {"nearest", "one-to-one"}
         Target-to-estimate matching of the training loss (see
         :func:`koopman_place.dmd_loss.eigenvalue_loss`) and of the validation.
+    backtrack : float or None
+        When a policy's validation error exceeds ``backtrack`` times its best,
+        the policy returns to its best parameters, its Adam moments are
+        cleared and its learning rate is multiplied by `lr_decay` (the
+        gradient step fell off a cliff of the loss). None: never.
+    lr_decay : float
+        Factor in (0, 1] applied to a policy's learning rate at each backtrack.
     """
 
     max_steps: int = 200
@@ -64,6 +71,8 @@ class PathwiseConfig:
     n_validation: int = 20
     min_delta: float = 0.0
     matching: str = "nearest"
+    backtrack: object = None
+    lr_decay: float = 0.5
 
     def __post_init__(self):
         for name in ("max_steps", "batch_size", "T", "delay", "eval_every", "patience",
@@ -79,6 +88,15 @@ class PathwiseConfig:
             raise ValueError(f"T ({self.T}) must exceed delay ({self.delay})")
         if self.matching not in ("nearest", "one-to-one"):
             raise ValueError(f"matching must be 'nearest' or 'one-to-one', got {self.matching!r}")
+        if self.backtrack is not None:
+            if isinstance(self.backtrack, (bool, str)) or not isinstance(
+                    self.backtrack, (int, float, np.integer, np.floating)):
+                raise TypeError(f"backtrack must be a real number or None, "
+                                f"got {type(self.backtrack).__name__}")
+            if not (self.backtrack >= 1 and math.isfinite(self.backtrack)):
+                raise ValueError(f"backtrack must be finite and at least 1, got {self.backtrack}")
+        if not (0 < self.lr_decay <= 1):
+            raise ValueError(f"lr_decay must lie in (0, 1], got {self.lr_decay}")
 
 
 def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
@@ -104,7 +122,8 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
     list of TrainResult
         One per policy. ``stop_epoch`` and ``best_epoch`` count steps;
         ``history["mean_reward"]`` is minus the training loss;
-        ``history["n_degenerate"]`` counts runs without gradient per step.
+        ``history["n_degenerate"]`` counts runs without gradient per step;
+        ``history["lr"]`` is the learning rate of each step (lowered by backtracks).
 
     Examples
     --------
@@ -136,6 +155,10 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
 
     params = list(policy.params.values())
     opt = BatchedAdam(params, lr=config.lr)
+    # One learning rate per policy (a column, so Adam's update broadcasts it), lowered by backtracks.
+    lr = np.full((P, 1), float(config.lr))
+    opt.lr = lr
+    hist_lr = np.full((P, config.max_steps), np.nan)
     best = [p.detach().clone() for p in params]
     best_err = np.full(P, np.inf)
     best_step = np.zeros(P, dtype=np.int64)
@@ -172,6 +195,19 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
             with torch.no_grad():
                 best[:] = [torch.where(mask.view((-1,) + (1,) * (p.dim() - 1)), p, b)
                            for b, p in zip(best, params)]
+        if config.backtrack is not None:
+            back = np.zeros(P, dtype=bool)
+            # A non-finite validation error is a cliff as well.
+            back[idx] = ~(err <= config.backtrack * best_err[idx]) & np.isfinite(best_err[idx])
+            if back.any():
+                mask = torch.from_numpy(back)
+                with torch.no_grad():
+                    for b, p in zip(best, params):
+                        p.copy_(torch.where(mask.view((-1,) + (1,) * (p.dim() - 1)), b, p))
+                opt.m[back] = 0.0
+                opt.v[back] = 0.0
+                opt.steps[back] = 0.0
+                lr[back] *= config.lr_decay
         return active & (step - best_step >= config.patience) & (step > 0)
 
     validate(0)
@@ -216,6 +252,7 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
                 for p in params:
                     if p.grad is not None:
                         p.grad.nan_to_num_(0.0, 0.0, 0.0)
+            hist_lr[idx, step - 1] = lr[idx, 0]
             opt.step(mask)
             n_skipped[idx] += (~step_ok).numpy()
             hist_time[step - 1] = time.perf_counter() - t_start
@@ -254,7 +291,8 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
                      "n_degenerate": hist_deg[p, :n].copy(),
                      "wall_time": hist_time[:n].copy(),
                      "validation_epoch": val_step[:n_val_done][checks].copy(),
-                     "validation_error": val_error[p, :n_val_done][checks].copy()}))
+                     "validation_error": val_error[p, :n_val_done][checks].copy(),
+                     "lr": hist_lr[p, :n].copy()}))
     return results
 
 

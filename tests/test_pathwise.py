@@ -319,3 +319,60 @@ def test_one_to_one_beyond_enumeration_uses_optimal_assignment():
     np.testing.assert_allclose(err.detach().numpy(), brute, rtol=0, atol=1e-10)
     err.sum().backward()
     assert torch.isfinite(Y.grad).all()
+
+
+# ---------------------------------------------------------------------- backtracking
+def test_backtrack_returns_to_the_best_parameters_and_lowers_the_learning_rate():
+    plant = systems.vanderpol()
+    poles = 0.96 * np.exp([0.2j, -0.2j])
+    make = lambda: koopman_policy_from_sl(plant, poles, seed=0, n_sequences=20, T=100)
+    # A step far too long leaves the basin; with backtrack=1 any worse validation goes back.
+    cfg = dict(max_steps=8, eval_every=1, lr=0.5, patience=50)
+    free = train_pathwise(plant, make(), poles, [3], _small_config(**cfg))[0]
+    assert np.max(free.history["validation_error"]) > 2 * free.best_validation_error
+    np.testing.assert_array_equal(free.history["lr"], 0.5)
+
+    r = train_pathwise(plant, make(), poles, [3],
+                       _small_config(backtrack=1.0, lr_decay=1e-9, **cfg))[0]
+    lr, val = r.history["lr"], r.history["validation_error"]
+    k = int(np.flatnonzero(lr < 0.5)[0])  # first step after a backtrack (step k + 1)
+    assert k >= 1 and lr[k] == pytest.approx(0.5e-9)
+    # The failing check is at step k; from then on the policy sits at its best (a 1e-9 lr).
+    best_before = np.min(val[r.history["validation_epoch"] < k])
+    assert val[r.history["validation_epoch"] == k][0] > best_before
+    np.testing.assert_allclose(val[r.history["validation_epoch"] > k], best_before, rtol=1e-6)
+    assert r.best_validation_error == pytest.approx(best_before, rel=1e-6)
+    # Same seed, same result; a batch-mate does not change it.
+    r2 = train_pathwise(plant, make(), poles, [3], _small_config(backtrack=1.0, lr_decay=1e-9, **cfg))[0]
+    for name in r.params:
+        np.testing.assert_array_equal(r.params[name], r2.params[name])
+    np.testing.assert_array_equal(r.history["lr"], r2.history["lr"])
+    from koopman_place.policies import policy_from_state
+    state = make().state_dict()
+    state["params"] = {n: np.concatenate([v, v]) for n, v in state["params"].items()}
+    state["poles"] = np.concatenate([state["poles"]] * 2)
+    rs = train_pathwise(plant, policy_from_state(state), poles, [7, 3],
+                        _small_config(backtrack=1.0, lr_decay=1e-9, **cfg))
+    np.testing.assert_array_equal(rs[1].history["lr"], r.history["lr"])
+    for name in r.params:
+        np.testing.assert_allclose(rs[1].params[name], r.params[name], rtol=1e-10, atol=1e-12)
+
+
+def test_backtrack_options_are_checked_and_reach_the_trainer():
+    from koopman_place.koopman import _pathwise_config
+    from koopman_place.options import DesignOptions
+    with pytest.raises(ValueError, match="backtrack"):
+        PathwiseConfig(backtrack=0.5)
+    with pytest.raises(TypeError, match="backtrack"):
+        PathwiseConfig(backtrack="2")
+    with pytest.raises(ValueError, match="lr_decay"):
+        PathwiseConfig(lr_decay=0.0)
+    with pytest.raises(ValueError, match="pathwise_backtrack"):
+        DesignOptions(pathwise_backtrack=0.9)
+    with pytest.raises(TypeError, match="pathwise_backtrack"):
+        DesignOptions(pathwise_backtrack="off")
+    with pytest.raises(ValueError, match="pathwise_lr_decay"):
+        DesignOptions(pathwise_lr_decay=1.5)
+    cfg = _pathwise_config(DesignOptions(pathwise_backtrack=3.0, pathwise_lr_decay=0.25))
+    assert (cfg.backtrack, cfg.lr_decay) == (3.0, 0.25)
+    assert _pathwise_config(DesignOptions(pathwise_backtrack=None)).backtrack is None
