@@ -246,7 +246,8 @@ def _pathwise_config(options):
                           eval_every=options.pathwise_eval_every,
                           patience=options.pathwise_patience, n_validation=options.n_validation,
                           matching=options.matching, backtrack=options.pathwise_backtrack,
-                          lr_decay=options.pathwise_lr_decay)
+                          lr_decay=options.pathwise_lr_decay,
+                          lr_schedule=options.pathwise_lr_schedule)
 
 
 def _result_info(res, seed, wall, n_jobs):

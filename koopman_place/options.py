@@ -91,6 +91,8 @@ class DesignOptions:
         rate times `pathwise_lr_decay` (decision D15 of the README). None: never.
     pathwise_lr_decay : float
         Learning-rate factor of a backtrack, in (0, 1].
+    pathwise_lr_schedule : {"constant", "cosine"}
+        Learning-rate schedule of the pathwise methods over `pathwise_steps`.
     operating_point : None, str or (array_like, array_like)
         Linearisation design only: ``(x_e, u_e)``, a rule (``"auto"``,
         ``"origin"``, ``"natural"``), or None for decision D9 of the README.
@@ -154,6 +156,7 @@ class DesignOptions:
     pathwise_patience: int = 100
     pathwise_backtrack: object = None
     pathwise_lr_decay: float = 0.5
+    pathwise_lr_schedule: str = "constant"
     operating_point: object = None
     data_integrator: str = "fast"
     progress: object = None
@@ -239,6 +242,9 @@ class DesignOptions:
         self.pathwise_lr_decay = _check_real(self.pathwise_lr_decay, "pathwise_lr_decay")
         if not 0 < self.pathwise_lr_decay <= 1:
             raise ValueError(f"pathwise_lr_decay must lie in (0, 1], got {self.pathwise_lr_decay}")
+        if self.pathwise_lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"pathwise_lr_schedule must be 'constant' or 'cosine', "
+                             f"got {self.pathwise_lr_schedule!r}")
         if self.data_integrator not in ("fast", "cvodes"):
             raise ValueError(f"data_integrator must be 'fast' or 'cvodes', "
                              f"got {self.data_integrator!r}")

@@ -59,6 +59,9 @@ class PathwiseConfig:
         gradient step fell off a cliff of the loss). None: never.
     lr_decay : float
         Factor in (0, 1] applied to a policy's learning rate at each backtrack.
+    lr_schedule : {"constant", "cosine"}
+        "cosine" multiplies every learning rate by ``(1 + cos(pi s / max_steps)) / 2``
+        at step ``s`` (from 1 at the start to 0 at `max_steps`).
     """
 
     max_steps: int = 200
@@ -73,6 +76,7 @@ class PathwiseConfig:
     matching: str = "nearest"
     backtrack: object = None
     lr_decay: float = 0.5
+    lr_schedule: str = "constant"
 
     def __post_init__(self):
         for name in ("max_steps", "batch_size", "T", "delay", "eval_every", "patience",
@@ -95,6 +99,8 @@ class PathwiseConfig:
                                 f"got {type(self.backtrack).__name__}")
             if not (self.backtrack >= 1 and math.isfinite(self.backtrack)):
                 raise ValueError(f"backtrack must be finite and at least 1, got {self.backtrack}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
         if not (0 < self.lr_decay <= 1):
             raise ValueError(f"lr_decay must lie in (0, 1], got {self.lr_decay}")
 
@@ -157,7 +163,7 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
     opt = BatchedAdam(params, lr=config.lr)
     # One learning rate per policy (a column, so Adam's update broadcasts it), lowered by backtracks.
     lr = np.full((P, 1), float(config.lr))
-    opt.lr = lr
+    opt.lr = lr.copy()
     hist_lr = np.full((P, config.max_steps), np.nan)
     best = [p.detach().clone() for p in params]
     best_err = np.full(P, np.inf)
@@ -252,7 +258,10 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
                 for p in params:
                     if p.grad is not None:
                         p.grad.nan_to_num_(0.0, 0.0, 0.0)
-            hist_lr[idx, step - 1] = lr[idx, 0]
+            factor = (0.5 * (1.0 + math.cos(math.pi * (step - 1) / config.max_steps))
+                      if config.lr_schedule == "cosine" else 1.0)
+            opt.lr = lr * factor
+            hist_lr[idx, step - 1] = opt.lr[idx, 0]
             opt.step(mask)
             n_skipped[idx] += (~step_ok).numpy()
             hist_time[step - 1] = time.perf_counter() - t_start

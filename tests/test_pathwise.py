@@ -376,3 +376,26 @@ def test_backtrack_options_are_checked_and_reach_the_trainer():
     cfg = _pathwise_config(DesignOptions(pathwise_backtrack=3.0, pathwise_lr_decay=0.25))
     assert (cfg.backtrack, cfg.lr_decay) == (3.0, 0.25)
     assert _pathwise_config(DesignOptions(pathwise_backtrack=None)).backtrack is None
+
+
+def test_cosine_schedule_follows_the_formula_and_changes_the_steps():
+    plant = systems.vanderpol()
+    poles = 0.96 * np.exp([0.2j, -0.2j])
+    make = lambda: koopman_policy_from_sl(plant, poles, seed=0, n_sequences=20, T=100)
+    cfg = dict(max_steps=4, lr=1e-2)
+    r = train_pathwise(plant, make(), poles, [1], _small_config(lr_schedule="cosine", **cfg))[0]
+    s = np.arange(4)
+    np.testing.assert_allclose(r.history["lr"], 1e-2 * 0.5 * (1 + np.cos(np.pi * s / 4)),
+                               rtol=1e-15)
+    c = train_pathwise(plant, make(), poles, [1], _small_config(**cfg))[0]
+    np.testing.assert_array_equal(c.history["lr"], 1e-2)
+    # The first step has the full rate either way; later steps differ.
+    assert r.history["mean_reward"][1] == c.history["mean_reward"][1]
+    assert any(not np.array_equal(r.params[k], c.params[k]) for k in r.params)
+    with pytest.raises(ValueError, match="lr_schedule"):
+        PathwiseConfig(lr_schedule="step")
+    from koopman_place.koopman import _pathwise_config
+    from koopman_place.options import DesignOptions
+    with pytest.raises(ValueError, match="pathwise_lr_schedule"):
+        DesignOptions(pathwise_lr_schedule="linear")
+    assert _pathwise_config(DesignOptions(pathwise_lr_schedule="cosine")).lr_schedule == "cosine"
