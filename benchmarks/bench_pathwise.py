@@ -16,6 +16,12 @@ Run from the repository root::
    and in total, and the evaluation error of ``evaluate_policies(n_runs=50,
    seed=10000)`` before and after. Goal: one design in <= 10 s.
 
+3. With --design: one whole ``design_pole_placement(method="pathwise")`` at
+   the DesignOptions defaults (start selection included) on the same target
+   and seed, and the same design with the options given by --compare
+   (JSON, e.g. the previous defaults), timed in the same process; evaluation
+   error of ``evaluate(n_runs=50, seed=10000)``. Goal: <= 10 s at the defaults.
+
 Single-threaded torch; times are medians.
 """
 
@@ -96,13 +102,33 @@ def _design(label, plant, policy, lr):
     print(f"    evaluation (50 runs, seed 10000): before {before:.4f}  after {after:.4f}")
 
 
+def bench_design(compare):
+    import json
+
+    import koopman_place
+    for label, opts in (("defaults", {}), (f"with {compare}", json.loads(compare))):
+        t = time.perf_counter()
+        c = koopman_place.design_pole_placement(systems.vanderpol(), POLES, method="pathwise",
+                                                seed=0, progress=False, **opts)
+        wall = time.perf_counter() - t
+        print(f"[3] pathwise design, {label}: {wall:.2f} s (start selection "
+              f"{c.info['init_wall_time']:.2f} s), {c.info['stop_epoch']} steps, "
+              f"evaluation {c.evaluate(n_runs=50, seed=10000):.4f}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sn", action="store_true", help="also design from an SN-pretrained policy")
     ap.add_argument("--lr", type=float, nargs="+", default=[PathwiseConfig.lr],
                     help="Adam learning rates to design with (default: the PathwiseConfig default)")
+    ap.add_argument("--design", action="store_true",
+                    help="also time whole pathwise designs at the DesignOptions defaults")
+    ap.add_argument("--compare", default='{"pathwise_backtrack": 1.5, "pathwise_lr": 0.002}',
+                    help="JSON options of the second design of --design")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    if args.design:
+        bench_design(args.compare)
     bench_adjoint()
     plant = systems.vanderpol()
     for lr in args.lr:

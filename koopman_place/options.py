@@ -86,13 +86,15 @@ class DesignOptions:
         Validation interval and patience of the pathwise methods, in steps
         (our choice: 5 and 100).
     pathwise_backtrack : float or None
-        Pathwise methods: a validation error above this multiple of the best
-        so far returns the policy to its best parameters with its learning
-        rate times `pathwise_lr_decay` (decision D15 of the README). None: never.
+        ``method="pathwise"``: a validation error above this multiple of the
+        best so far returns the policy to its best parameters, clears its
+        Adam moments and multiplies its learning rate by `pathwise_lr_decay`
+        (decision D15 of the README). None (default): never.
     pathwise_lr_decay : float
-        Learning-rate factor of a backtrack, in (0, 1].
+        Learning-rate factor of a backtrack, in (0, 1] (default 0.5).
     pathwise_lr_schedule : {"constant", "cosine"}
-        Learning-rate schedule of the pathwise methods over `pathwise_steps`.
+        ``method="pathwise"``: learning-rate schedule over `pathwise_steps`
+        (default "constant"; D15).
     operating_point : None, str or (array_like, array_like)
         Linearisation design only: ``(x_e, u_e)``, a rule (``"auto"``,
         ``"origin"``, ``"natural"``), or None for decision D9 of the README.
