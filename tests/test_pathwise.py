@@ -342,3 +342,83 @@ def test_adjoint_lanes_match_one_run_at_a_time(N):
         np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12 * np.abs(a).max())
     for a, b in zip(one.backward(X, theta, gY, None, pidx, None), many.backward(X, theta, gY, None, pidx, None)):
         np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12 * np.abs(a).max())
+
+
+# ---------------------------------------------------------------------- backtracking
+def test_backtrack_returns_to_the_best_parameters_and_lowers_the_learning_rate():
+    plant = systems.vanderpol()
+    poles = 0.96 * np.exp([0.2j, -0.2j])
+    make = lambda: koopman_policy_from_sl(plant, poles, seed=0, n_sequences=20, T=100)
+    # A step far too long leaves the basin; with backtrack=1 any worse validation goes back.
+    cfg = dict(max_steps=8, eval_every=1, lr=0.5, patience=50)
+    free = train_pathwise(plant, make(), poles, [3], _small_config(**cfg))[0]
+    assert np.max(free.history["validation_error"]) > 2 * free.best_validation_error
+    np.testing.assert_array_equal(free.history["lr"], 0.5)
+
+    r = train_pathwise(plant, make(), poles, [3],
+                       _small_config(backtrack=1.0, lr_decay=1e-9, **cfg))[0]
+    lr, val = r.history["lr"], r.history["validation_error"]
+    k = int(np.flatnonzero(lr < 0.5)[0])  # first step after a backtrack (step k + 1)
+    assert k >= 1 and lr[k] == pytest.approx(0.5e-9)
+    # The failing check is at step k; from then on the policy sits at its best (a 1e-9 lr).
+    best_before = np.min(val[r.history["validation_epoch"] < k])
+    assert val[r.history["validation_epoch"] == k][0] > best_before
+    np.testing.assert_allclose(val[r.history["validation_epoch"] > k], best_before, rtol=1e-6)
+    assert r.best_validation_error == pytest.approx(best_before, rel=1e-6)
+    # Same seed, same result; a batch-mate does not change it.
+    r2 = train_pathwise(plant, make(), poles, [3], _small_config(backtrack=1.0, lr_decay=1e-9, **cfg))[0]
+    for name in r.params:
+        np.testing.assert_array_equal(r.params[name], r2.params[name])
+    np.testing.assert_array_equal(r.history["lr"], r2.history["lr"])
+    from koopman_place.policies import policy_from_state
+    state = make().state_dict()
+    state["params"] = {n: np.concatenate([v, v]) for n, v in state["params"].items()}
+    state["poles"] = np.concatenate([state["poles"]] * 2)
+    rs = train_pathwise(plant, policy_from_state(state), poles, [7, 3],
+                        _small_config(backtrack=1.0, lr_decay=1e-9, **cfg))
+    np.testing.assert_array_equal(rs[1].history["lr"], r.history["lr"])
+    for name in r.params:
+        np.testing.assert_allclose(rs[1].params[name], r.params[name], rtol=1e-10, atol=1e-12)
+
+
+def test_backtrack_options_are_checked_and_reach_the_trainer():
+    from koopman_place.koopman import _pathwise_config
+    from koopman_place.options import DesignOptions
+    with pytest.raises(ValueError, match="backtrack"):
+        PathwiseConfig(backtrack=0.5)
+    with pytest.raises(TypeError, match="backtrack"):
+        PathwiseConfig(backtrack="2")
+    with pytest.raises(ValueError, match="lr_decay"):
+        PathwiseConfig(lr_decay=0.0)
+    with pytest.raises(ValueError, match="pathwise_backtrack"):
+        DesignOptions(pathwise_backtrack=0.9)
+    with pytest.raises(TypeError, match="pathwise_backtrack"):
+        DesignOptions(pathwise_backtrack="off")
+    with pytest.raises(ValueError, match="pathwise_lr_decay"):
+        DesignOptions(pathwise_lr_decay=1.5)
+    cfg = _pathwise_config(DesignOptions(pathwise_backtrack=3.0, pathwise_lr_decay=0.25))
+    assert (cfg.backtrack, cfg.lr_decay) == (3.0, 0.25)
+    assert _pathwise_config(DesignOptions(pathwise_backtrack=None)).backtrack is None
+
+
+def test_cosine_schedule_follows_the_formula_and_changes_the_steps():
+    plant = systems.vanderpol()
+    poles = 0.96 * np.exp([0.2j, -0.2j])
+    make = lambda: koopman_policy_from_sl(plant, poles, seed=0, n_sequences=20, T=100)
+    cfg = dict(max_steps=4, lr=1e-2)
+    r = train_pathwise(plant, make(), poles, [1], _small_config(lr_schedule="cosine", **cfg))[0]
+    s = np.arange(4)
+    np.testing.assert_allclose(r.history["lr"], 1e-2 * 0.5 * (1 + np.cos(np.pi * s / 4)),
+                               rtol=1e-15)
+    c = train_pathwise(plant, make(), poles, [1], _small_config(**cfg))[0]
+    np.testing.assert_array_equal(c.history["lr"], 1e-2)
+    # The first step has the full rate either way; later steps differ.
+    assert r.history["mean_reward"][1] == c.history["mean_reward"][1]
+    assert any(not np.array_equal(r.params[k], c.params[k]) for k in r.params)
+    with pytest.raises(ValueError, match="lr_schedule"):
+        PathwiseConfig(lr_schedule="step")
+    from koopman_place.koopman import _pathwise_config
+    from koopman_place.options import DesignOptions
+    with pytest.raises(ValueError, match="pathwise_lr_schedule"):
+        DesignOptions(pathwise_lr_schedule="linear")
+    assert _pathwise_config(DesignOptions(pathwise_lr_schedule="cosine")).lr_schedule == "cosine"
