@@ -425,7 +425,7 @@ def load_controller(path, plant=None):
         opts = dict(state["options"])
         if opts.get("extra_poles") is not None:
             opts["extra_poles"] = [complex(a, b) for a, b in opts["extra_poles"]]
-        for key in ("rl_hidden", "loss_weights", "init_bandwidths"):
+        for key in ("rl_hidden", "loss_weights", "init_bandwidths", "init_gain_scales"):
             if key in opts:
                 opts[key] = tuple(opts[key])
         # Options added after a file was written take their defaults.

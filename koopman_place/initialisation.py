@@ -231,8 +231,13 @@ def linear_candidates(Y, U, poles, seed, options):
 
     ``"sl"`` from the global least-squares model, ``"local(h)"`` from the
     kernel-weighted local model around the estimated operating point, one per
-    bandwidth in ``options.init_bandwidths``. A candidate whose model cannot
-    place the poles is left out.
+    bandwidth in ``options.init_bandwidths``. Each of these gains ``k`` also
+    enters scaled, ``g k`` for every ``g != 1`` in
+    ``options.init_gain_scales``, named ``"sl x1.25"`` etc. (decision D15 of
+    the README): near ``|lambda| = 1`` small errors of an identified model
+    move the placed poles a lot, and a gain-margin scan on the validation
+    runs of the real plant corrects the loop gain from data. A model that
+    cannot place the poles is left out.
 
     Parameters
     ----------
@@ -258,8 +263,9 @@ def linear_candidates(Y, U, poles, seed, options):
         try:
             k = _place(A, B, design, options.max_cond)
             A_lat, B_lat = _latent_pair(A, B, K)
-            out[name] = affine_koopman_parameters(k, y_e, u_e, A_lat, B_lat, poles,
-                                                  options.hidden, seed, options.max_cond)
+            for g in options.init_gain_scales:
+                out[name if g == 1.0 else f"{name} x{g:g}"] = affine_koopman_parameters(
+                    g * k, y_e, u_e, A_lat, B_lat, poles, options.hidden, seed, options.max_cond)
         except (ControllabilityError, ValueError, np.linalg.LinAlgError):
             continue
     return out

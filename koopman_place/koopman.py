@@ -117,6 +117,69 @@ def _train(plant, policy, jobs, options):
                                  callback=options.callback)
 
 
+def start_family(name):
+    """The model a start comes from: ``"sl x1.25"`` and ``"sl"`` are both ``"sl"`` (decision D16)."""
+    return name.split(" x")[0]
+
+
+def _probe_other_family(plant, jobs, options, report, candidates, results, restarts,
+                        epochs_trained, final, member):
+    """Train the best start of another model family briefly; keep it when it beats the result.
+
+    A start's validation error predicts its trained error poorly across
+    families (an SN fit and a linear model that start level can end a factor
+    of several apart), and which family is best varies with the seed's data.
+    So, per job, the best-ranked start whose family (:func:`start_family`)
+    differs from those already trained is trained for
+    ``options.probe_epochs`` epochs; if its best validation error is below
+    the job's result, it is trained on from there (at most
+    ``min(max_epochs, patience)`` more epochs) and replaces the result
+    (decision D16 of the README). Updates `results`, `report`,
+    `epochs_trained` and the parameters of `final` in place; returns, per
+    job, None or a dict (``start``, ``best_validation_error``, ``won``).
+    """
+    out = [None] * len(jobs)
+    if options.probe_epochs <= 0 or not candidates:
+        return out
+    probe = []
+    for j, r in enumerate(report):
+        tried = {start_family(n) for n in r["ranking"][:restarts[j] + 1]}
+        alt = next((n for n in r["ranking"] if start_family(n) not in tried), None)
+        if alt is not None and results[j].stop_reason != "interrupted":
+            probe.append((j, alt))
+    if not probe:
+        return out
+    psi, A, B = _stack([candidates[j][alt] for j, alt in probe])
+    trial = KoopmanPolicy(psi, A, B, np.stack([jobs[j][0] for j, _ in probe]),
+                          max_cond=options.max_cond)
+    short = dataclasses.replace(options, max_epochs=min(options.max_epochs, options.probe_epochs))
+    trial_results = _train(plant, trial, [jobs[j] for j, _ in probe], short)
+    wins = [i for i, (j, _) in enumerate(probe)
+            if trial_results[i].best_validation_error < results[j].best_validation_error]
+    for i, (j, _) in enumerate(probe):
+        epochs_trained[j] += trial_results[i].stop_epoch
+    if wins:
+        # The winners go on from their best probe parameters (trial holds them);
+        # the continuation validates them first, so it can only improve on them.
+        more = dataclasses.replace(options, max_epochs=min(options.max_epochs, options.patience))
+        cont = trial.select(wins)
+        cont_results = _train(plant, cont, [jobs[probe[i][0]] for i in wins], more)
+        for w, i in enumerate(wins):
+            j, t, c = probe[i][0], trial_results[i], cont_results[w]
+            epochs_trained[j] += c.stop_epoch
+            results[j] = dataclasses.replace(
+                c, best_epoch=t.best_epoch + c.best_epoch if c.best_epoch else t.best_epoch,
+                stop_epoch=t.stop_epoch + c.stop_epoch)
+            report[j]["chosen"] = probe[i][1]
+            with torch.no_grad():
+                for k in final.params:
+                    final.params[k][member[j]] = cont.params[k][w]
+    for i, (j, alt) in enumerate(probe):
+        out[j] = {"start": alt, "best_validation_error": float(trial_results[i].best_validation_error),
+                  "won": i in wins}
+    return out
+
+
 def design_koopman(plant, jobs, options, *, cache):
     """Controllers of the proposed method for each ``(poles, seed)`` job, trained as one batch.
 
@@ -172,6 +235,8 @@ def design_koopman(plant, jobs, options, *, cache):
                     for k in merged.params:
                         merged.params[k][member[j]] = retry.params[k][i]
         final = merged
+    probes = _probe_other_family(plant, jobs, options, report, candidates, results, restarts,
+                                 epochs_trained, final, member)
     wall = time.perf_counter() - t0
     sn_fits = cache.get("sn_fits", {})
     out = []
@@ -183,6 +248,8 @@ def design_koopman(plant, jobs, options, *, cache):
                 "n_skipped": res.n_skipped, "best_validation_error": res.best_validation_error,
                 "init": report[j]["chosen"], "init_validation": report[j]["validation"],
                 "restarts": restarts[j], "epochs_trained": epochs_trained[j]}
+        if probes[j] is not None:
+            info["probe"] = probes[j]
         if fit is not None:
             info["sn_best_epoch"] = int(fit.best_epoch[0])
         if res.best_epoch == 0 and res.stop_reason != "interrupted":

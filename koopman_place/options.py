@@ -74,6 +74,17 @@ class DesignOptions:
     init_bandwidths : tuple of float
         Kernel widths (in data standard deviations) of the local linear
         starts (our choice: (0.25, 0.5, 1.0)).
+    init_gain_scales : tuple of float
+        Factors applied to the gain of every data-driven linear start; each
+        scaled gain is a further candidate of the validation selection
+        (decision D15 of the README; our choice: the 19 factors ``1.05 ** k``,
+        ``k = -4 ... 14``, from 0.82 to 1.98).
+        ``(1.0,)`` keeps the designed gains only.
+    probe_epochs : int
+        After training, the best start of another model family (SN fit, global
+        or local linear model) is trained for this many epochs and kept, and
+        trained on, if it beats the result (decision D16 of the README; our
+        choice: 400). 0 switches the probe off.
     restarts : int
         When training makes no progress on its start, train again from the
         next-best start, this many times at most (our choice: 1), each time
@@ -141,7 +152,9 @@ class DesignOptions:
     matching: str = "nearest"
     init: str = "select"
     init_bandwidths: tuple = (0.25, 0.5, 1.0)
+    init_gain_scales: tuple = tuple(float(g) for g in np.round(1.05 ** np.arange(-4, 15), 4))
     restarts: int = 1
+    probe_epochs: int = 400
     pathwise_lr: float = 1e-3
     pathwise_steps: int = 600
     pathwise_eval_every: int = 5
@@ -160,7 +173,7 @@ class DesignOptions:
                               ("n_validation", 1), ("eval_every", 1), ("patience", 0),
                               ("n_sequences", 2), ("pretrain_epochs", 1),
                               ("pretrain_patience", 1), ("sn_batch_size", 1), ("hidden", 1),
-                              ("horizon", 1)):
+                              ("horizon", 1), ("probe_epochs", 0)):
             setattr(self, name, _check_int(getattr(self, name), name, minimum))
         if self.T <= self.delay:
             raise ValueError(f"T ({self.T}) must exceed delay ({self.delay})")
@@ -200,6 +213,14 @@ class DesignOptions:
         if any(v < 0 for v in w) or not any(v > 0 for v in w):
             raise ValueError(f"loss_weights must be >= 0 with at least one > 0, got {w}")
         self.loss_weights = w
+        if isinstance(self.init_gain_scales, (str, bytes)) or not isinstance(
+                self.init_gain_scales, (tuple, list, np.ndarray)):
+            raise TypeError(f"init_gain_scales must be a tuple of numbers > 0, got "
+                            f"{self.init_gain_scales!r}")
+        g = tuple(_check_real(v, f"init_gain_scales[{i}]") for i, v in enumerate(self.init_gain_scales))
+        if not g or any(v <= 0 for v in g):
+            raise ValueError(f"init_gain_scales must hold at least one number > 0, got {g}")
+        self.init_gain_scales = g
         if self.extra_poles is not None and np.size(self.extra_poles) > 0:
             from ._validation import check_poles
             check_poles(self.extra_poles, name="extra_poles")

@@ -212,7 +212,7 @@ def plan_units(runs, seeds_per_unit=5):
 def _design_kwargs(options_json):
     """DesignOptions keyword arguments from the JSON form of a run config."""
     kw = dict(options_json)
-    for key in ("rl_hidden", "loss_weights", "init_bandwidths"):
+    for key in ("rl_hidden", "loss_weights", "init_bandwidths", "init_gain_scales"):
         if key in kw and kw[key] is not None:
             kw[key] = tuple(kw[key])
     if kw.get("extra_poles") is not None:
