@@ -165,11 +165,11 @@ def _probe_other_family(plant, jobs, options, report, candidates, results, resta
         cont = trial.select(wins)
         cont_results = _train(plant, cont, [jobs[probe[i][0]] for i in wins], more)
         for w, i in enumerate(wins):
-            j, t, c = probe[i][0], trial_results[i], cont_results[w]
+            j, c = probe[i][0], cont_results[w]
             epochs_trained[j] += c.stop_epoch
-            results[j] = dataclasses.replace(
-                c, best_epoch=t.best_epoch + c.best_epoch if c.best_epoch else t.best_epoch,
-                stop_epoch=t.stop_epoch + c.stop_epoch)
+            # The result is the continuation's (its history, epochs and best epoch);
+            # a win is progress by itself: it beat a result no worse than its own start.
+            results[j] = c
             report[j]["chosen"] = probe[i][1]
             with torch.no_grad():
                 for k in final.params:
@@ -252,7 +252,8 @@ def design_koopman(plant, jobs, options, *, cache):
             info["probe"] = probes[j]
         if fit is not None:
             info["sn_best_epoch"] = int(fit.best_epoch[0])
-        if res.best_epoch == 0 and res.stop_reason != "interrupted":
+        won = probes[j] is not None and probes[j]["won"]
+        if res.best_epoch == 0 and not won and res.stop_reason != "interrupted":
             info["flag"] = "no_progress"
             warnings.warn(f"design for poles {np.round(target, 4)} (seed {seed}): end-to-end "
                           f"training never improved on its start {report[j]['chosen']!r} "

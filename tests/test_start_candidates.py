@@ -1,0 +1,127 @@
+"""Start candidates of the proposed method: scaled gains (D15) and the probe of another family (D16)."""
+
+import warnings
+
+import control
+import numpy as np
+import pytest
+import torch
+
+import systems
+from koopman_place import DesignOptions, design_many, design_pole_placement, fit_linear_model
+from koopman_place.initialisation import linear_candidates
+from koopman_place.koopman import start_family
+from koopman_place.policies import KoopmanPolicy
+
+TINY = dict(max_epochs=6, eval_every=3, n_validation=3, batch_size=3, T=60, n_sequences=20,
+            pretrain_epochs=3)
+POLES = np.array([0.95 * np.exp(0.2j), 0.95 * np.exp(-0.2j)])
+
+
+def _law(cand, poles, y):
+    psi, A, B = cand
+    pol = KoopmanPolicy(psi, A, B, poles[None], max_cond=1e8)
+    with torch.no_grad():
+        return pol.mean(torch.from_numpy(y)[None])[0].numpy()
+
+
+def test_scaled_gain_candidates_scale_the_placed_gain():
+    """'sl xg' is u = -g k y with k = control.acker on the least-squares model; g = 1 is 'sl'."""
+    plant = systems.vanderpol()
+    Y, U = plant.random_control_data(20, 100, seed=0)
+    opts = DesignOptions(init_gain_scales=(1.0, 1.5, 0.8))
+    cands = linear_candidates(Y, U, POLES, 0, opts)
+    assert {"sl", "sl x1.5", "sl x0.8"} <= set(cands)
+    assert {"local(0.5)", "local(0.5) x1.5"} <= set(cands)
+    A, B = fit_linear_model(Y, U)
+    k = np.real(np.asarray(control.acker(A, B, POLES))).reshape(1, -1)
+    y = np.random.default_rng(1).uniform(-2, 2, (7, 2))
+    for name, g in (("sl", 1.0), ("sl x1.5", 1.5), ("sl x0.8", 0.8)):
+        np.testing.assert_allclose(_law(cands[name], POLES, y), -g * y @ k.T, atol=1e-8)
+    # The local start is affine about its operating point: scaling keeps u at y_e.
+    d = _law(cands["local(0.5) x1.5"], POLES, y) - _law(cands["local(0.5) x1.5"], POLES, 0 * y)
+    d1 = _law(cands["local(0.5)"], POLES, y) - _law(cands["local(0.5)"], POLES, 0 * y)
+    np.testing.assert_allclose(d, 1.5 * d1, atol=1e-8)
+
+
+def test_gain_scales_one_gives_the_unscaled_candidates_only():
+    plant = systems.vanderpol()
+    Y, U = plant.random_control_data(20, 100, seed=0)
+    names = set(linear_candidates(Y, U, POLES, 0, DesignOptions(init_gain_scales=(1.0,))))
+    assert names == {"sl", "local(0.25)", "local(0.5)", "local(1)"}
+
+
+@pytest.mark.parametrize("bad, err", [((), ValueError), ((1.0, 0.0), ValueError),
+                                      ((1.0, -2.0), ValueError), ("1.0", TypeError),
+                                      ((1.0, "a"), TypeError), (1.0, TypeError)])
+def test_gain_scales_are_checked(bad, err):
+    with pytest.raises(err, match="init_gain_scales"):
+        DesignOptions(init_gain_scales=bad)
+
+
+def test_probe_epochs_are_checked():
+    with pytest.raises(ValueError, match="probe_epochs"):
+        DesignOptions(probe_epochs=-1)
+    with pytest.raises(TypeError, match="probe_epochs"):
+        DesignOptions(probe_epochs=1.5)
+
+
+def test_start_family():
+    assert start_family("sl x1.1025") == "sl"
+    assert start_family("local(0.25) x0.8227") == "local(0.25)"
+    assert start_family("local(1)") == "local(1)"
+    assert start_family("sn") == "sn"
+
+
+def test_probe_trains_the_best_start_of_another_family():
+    """The probe's start is the best-ranked one of another family, and the result keeps the better."""
+    plant = systems.vanderpol()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        c = design_pole_placement(plant, POLES, method="koopman", seed=0, probe_epochs=6,
+                                  restarts=0, **TINY)
+        off = design_pole_placement(plant, POLES, method="koopman", seed=0, probe_epochs=0,
+                                    restarts=0, **TINY)
+    v = c.info["init_validation"]
+    first = min(v, key=lambda n: (v[n], n))
+    probe = c.info["probe"]
+    ranking = sorted(v, key=lambda n: (v[n], n))
+    assert probe["start"] == next(n for n in ranking if start_family(n) != start_family(first))
+    assert "probe" not in off.info
+    # The first phase is the same training as without the probe: the result changes only on a win.
+    if probe["won"]:
+        assert c.info["best_validation_error"] < off.info["best_validation_error"]
+        assert probe["best_validation_error"] < off.info["best_validation_error"]
+    else:
+        assert c.info["best_validation_error"] == off.info["best_validation_error"]
+    assert c.info["init"] == (probe["start"] if probe["won"] else first)
+
+
+def test_probe_that_wins_replaces_the_controller(monkeypatch):
+    """Whether the probe wins or not, the controller holds the parameters whose validation error it
+    reports. The first training's results are marked infinitely bad so that every probe wins."""
+    import dataclasses
+    from koopman_place import koopman
+    from koopman_place.initialisation import validation_errors
+    real, calls = koopman._train, []
+
+    def first_is_noop(plant, policy, jobs, options):
+        calls.append(len(jobs))
+        out = real(plant, policy, jobs, options)
+        if len(calls) == 1:
+            out = [dataclasses.replace(r, best_validation_error=np.inf) for r in out]
+        return out
+
+    monkeypatch.setattr(koopman, "_train", first_is_noop)
+    plant = systems.vanderpol()
+    jobs = [(POLES, s) for s in range(6)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        ctrls = design_many(plant, jobs, "koopman", probe_epochs=6, restarts=0, **TINY)
+    assert calls == [6, 6, 6] and all(c.info["probe"]["won"] for c in ctrls)
+    for c in ctrls:
+        err = validation_errors(plant, c.policy, np.stack([POLES]), [c.info["seed"]],
+                                c.options.train_config())
+        assert err[0] == pytest.approx(c.info["best_validation_error"], rel=1e-9)
+        assert c.info["init"] == (c.info["probe"]["start"] if c.info["probe"]["won"]
+                                  else min(c.info["init_validation"], key=c.info["init_validation"].get))
