@@ -188,7 +188,10 @@ def design_koopman(plant, jobs, options, *, cache):
     the paper's REINFORCE through the Ackermann layer, keeping the best
     validation parameters. A job whose training never improves on its start
     is trained again from its next-best start (``options.restarts``), and
-    a warning says when the result is still no better than its start.
+    a warning says when the result is still no better than its start. The
+    best start of another model family is then trained briefly and replaces
+    the result when it beats it (``options.probe_epochs``, decision D16;
+    ``info["probe"]``).
 
     Parameters
     ----------
