@@ -185,7 +185,7 @@ class TrainResult:
 
 def run_rngs(seeds, stream):
     """One generator per policy for a named stream, independent of the batch it trains in."""
-    tags = {"train": 1, "validation": 2, "evaluation": 3}
+    tags = {"train": 1, "validation": 2, "evaluation": 3, "selection": 4}
     return [np.random.default_rng([int(s), tags[stream]]) for s in seeds]
 
 

@@ -271,14 +271,16 @@ def linear_candidates(Y, U, poles, seed, options):
     return out
 
 
-def validation_errors(plant, policy, targets, seeds, config):
+def validation_errors(plant, policy, targets, seeds, config, stream="validation", n_runs=None):
     """Mean error of each member of `policy` on the engine's validation runs of its seed, ``(P,)``.
 
     These are exactly the runs the engine validates on (same seeds, same
     draws), so the error of the selected start is the engine's epoch-0 error.
+    ``stream="selection"`` draws `n_runs` further runs of each seed instead,
+    independent of the validation runs (decision D17).
     """
-    n_val, T = config.n_validation, config.T
-    x0, ey, _ = _draw(plant, run_rngs(seeds, "validation"), n_val, T)
+    n_val, T = (config.n_validation if n_runs is None else n_runs), config.T
+    x0, ey, _ = _draw(plant, run_rngs(seeds, stream), n_val, T)
     P = policy.n_policies
     sim = fast_simulator(plant, policy.layer_sizes)
     pidx = np.repeat(np.arange(P), n_val)
@@ -293,8 +295,18 @@ def _stack(cands):
     return psi, torch.cat([c[1] for c in cands]), torch.cat([c[2] for c in cands])
 
 
+#: Candidates per job scored again on the selection runs (decision D17).
+SELECTION_LEADERS = 8
+
+
 def select_initialisation(plant, jobs, candidates, options):
     """Pick, for every job, the candidate start with the lowest validation error.
+
+    With ``options.init_selection_runs`` above ``n_validation``, the
+    :data:`SELECTION_LEADERS` best candidates on the validation runs are run
+    again on further runs of their seed (the ``"selection"`` stream), and
+    ranked by their mean error over all ``init_selection_runs`` runs; the
+    others follow in validation order (decision D17 of the README).
 
     Parameters
     ----------
@@ -309,8 +321,10 @@ def select_initialisation(plant, jobs, candidates, options):
     policy : KoopmanPolicy
         One member per job, started at its best candidate.
     report : list of dict
-        Per job: ``chosen``, ``validation`` (name -> error) and ``ranking``
-        (names from best to worst).
+        Per job: ``chosen``, ``validation`` (name -> error on the validation
+        runs), ``selection`` (name -> mean error over all selection runs, for
+        the re-scored leaders; empty when off) and ``ranking`` (names from
+        best to worst).
     """
     config = options.train_config()
     flat, owner = [], []
@@ -323,12 +337,29 @@ def select_initialisation(plant, jobs, candidates, options):
     seeds = [jobs[j][1] for j, _ in owner]
     policy = KoopmanPolicy(psi, A, B, targets, max_cond=options.max_cond)
     err = validation_errors(plant, policy, targets, seeds, config)
-    report = [{"validation": {}} for _ in jobs]
+    report = [{"validation": {}, "selection": {}} for _ in jobs]
     for (j, name), e in zip(owner, err):
         report[j]["validation"][name] = float(e)
+    rankings = [sorted(r["validation"], key=lambda n: (r["validation"][n], n)) for r in report]
+    n_more = options.init_selection_runs - config.n_validation
+    if n_more > 0:
+        # With many candidates the best of 20 runs is partly luck; the leaders
+        # are scored again on further runs, and ranked on all runs together.
+        top = [(j, n) for j, rk in enumerate(rankings) for n in rk[:SELECTION_LEADERS]]
+        idx = {o: i for i, o in enumerate(owner)}
+        sub = policy.select([idx[o] for o in top])
+        more = validation_errors(plant, sub, targets[[idx[o] for o in top]],
+                                 [jobs[j][1] for j, _ in top], config, stream="selection",
+                                 n_runs=n_more)
+        w = config.n_validation / options.init_selection_runs
+        for (j, n), e in zip(top, more):
+            report[j]["selection"][n] = float(w * report[j]["validation"][n] + (1 - w) * e)
+        for j, r in enumerate(report):
+            lead = sorted(r["selection"], key=lambda n: (r["selection"][n], n))
+            rankings[j] = lead + [n for n in rankings[j] if n not in r["selection"]]
     chosen = []
     for j, r in enumerate(report):
-        ranking = sorted(r["validation"], key=lambda n: (r["validation"][n], n))
+        ranking = rankings[j]
         r["ranking"] = ranking
         r["chosen"] = ranking[0]
         chosen.append(candidates[j][ranking[0]])

@@ -250,6 +250,7 @@ def design_koopman(plant, jobs, options, *, cache):
                 "stop_reason": res.stop_reason, "best_epoch": res.best_epoch,
                 "n_skipped": res.n_skipped, "best_validation_error": res.best_validation_error,
                 "init": report[j]["chosen"], "init_validation": report[j]["validation"],
+                "init_selection": report[j].get("selection", {}),
                 "restarts": restarts[j], "epochs_trained": epochs_trained[j]}
         if probes[j] is not None:
             info["probe"] = probes[j]

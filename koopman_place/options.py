@@ -80,6 +80,11 @@ class DesignOptions:
         (decision D15 of the README; our choice: the 19 factors ``1.05 ** k``,
         ``k = -4 ... 14``, from 0.82 to 1.98).
         ``(1.0,)`` keeps the designed gains only.
+    init_selection_runs : int
+        Runs on which the leading start candidates are finally ranked: the
+        ``n_validation`` validation runs and further runs of the same seed
+        (decision D17 of the README; our choice: 100). At most
+        ``n_validation`` ranks on the validation runs alone.
     probe_epochs : int
         After training, the best start of another model family (SN fit, global
         or local linear model) is trained for this many epochs and kept, and
@@ -155,6 +160,7 @@ class DesignOptions:
     init_gain_scales: tuple = tuple(float(g) for g in np.round(1.05 ** np.arange(-4, 15), 4))
     restarts: int = 1
     probe_epochs: int = 400
+    init_selection_runs: int = 100
     pathwise_lr: float = 1e-3
     pathwise_steps: int = 600
     pathwise_eval_every: int = 5
@@ -173,7 +179,8 @@ class DesignOptions:
                               ("n_validation", 1), ("eval_every", 1), ("patience", 0),
                               ("n_sequences", 2), ("pretrain_epochs", 1),
                               ("pretrain_patience", 1), ("sn_batch_size", 1), ("hidden", 1),
-                              ("horizon", 1), ("probe_epochs", 0)):
+                              ("horizon", 1), ("probe_epochs", 0),
+                              ("init_selection_runs", 1)):
             setattr(self, name, _check_int(getattr(self, name), name, minimum))
         if self.T <= self.delay:
             raise ValueError(f"T ({self.T}) must exceed delay ({self.delay})")

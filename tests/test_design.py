@@ -270,12 +270,16 @@ def test_initialisation_selection_keeps_the_best_candidate():
     jobs = [([lam, np.conj(lam)], 0), ([1.0, 1.0], 1)]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        ctrls = design_many(plant, jobs, "koopman", **dict(TINY, max_epochs=0, n_sequences=20))
+        ctrls = design_many(plant, jobs, "koopman", **dict(TINY, max_epochs=0, n_sequences=20,
+                                                              restarts=0, probe_epochs=0))
         trained = design_many(plant, jobs, "koopman", **dict(TINY, n_sequences=20))
     for c, t in zip(ctrls, trained):
         v = c.info["init_validation"]
         assert set(v) >= {"sn", "sl"} and any(k.startswith("local") for k in v)
-        assert c.info["init"] == min(v, key=v.get)
+        sel = c.info["init_selection"]
+        assert c.info["init"] == min(sel, key=sel.get)
+        # The re-scored leaders are the best on the validation runs.
+        assert set(sel) == set(sorted(v, key=lambda n: (v[n], n))[:len(sel)])
         # Epoch 0 validates the chosen start on the same runs: same number.
-        assert c.info["best_validation_error"] == min(v.values())
-        assert t.info["best_validation_error"] <= min(t.info["init_validation"].values())
+        assert c.info["best_validation_error"] == v[c.info["init"]]
+        assert t.info["best_validation_error"] <= t.info["init_validation"][t.info["init"]]

@@ -82,10 +82,12 @@ def test_probe_trains_the_best_start_of_another_family():
                                   restarts=0, **TINY)
         off = design_pole_placement(plant, POLES, method="koopman", seed=0, probe_epochs=0,
                                     restarts=0, **TINY)
-    v = c.info["init_validation"]
-    first = min(v, key=lambda n: (v[n], n))
+    v, sel = c.info["init_validation"], c.info["init_selection"]
+    ranking = (sorted(sel, key=lambda n: (sel[n], n))
+               + [n for n in sorted(v, key=lambda n: (v[n], n)) if n not in sel])
+    first = ranking[0]
+    assert off.info["init"] == first
     probe = c.info["probe"]
-    ranking = sorted(v, key=lambda n: (v[n], n))
     assert probe["start"] == next(n for n in ranking if start_family(n) != start_family(first))
     assert "probe" not in off.info
     # The first phase is the same training as without the probe: the result changes only on a win.
@@ -123,5 +125,27 @@ def test_probe_that_wins_replaces_the_controller(monkeypatch):
         err = validation_errors(plant, c.policy, np.stack([POLES]), [c.info["seed"]],
                                 c.options.train_config())
         assert err[0] == pytest.approx(c.info["best_validation_error"], rel=1e-9)
-        assert c.info["init"] == (c.info["probe"]["start"] if c.info["probe"]["won"]
-                                  else min(c.info["init_validation"], key=c.info["init_validation"].get))
+        assert c.info["init"] == c.info["probe"]["start"]
+
+
+def test_selection_runs_rank_the_leaders_on_all_runs():
+    """init_selection_runs=n: the leaders' score is the mean over the validation runs and n - n_val
+    further runs, computed here independently from the two streams."""
+    from koopman_place.initialisation import SELECTION_LEADERS, select_initialisation, validation_errors
+    from koopman_place.koopman import initial_policy
+    plant = systems.vanderpol()
+    opts = DesignOptions(**dict(TINY, init_selection_runs=7))
+    pol, rep, cands = initial_policy(plant, [(POLES, 0)], opts, {})
+    r = rep[0]
+    assert len(r["selection"]) == min(SELECTION_LEADERS, len(r["validation"]))
+    assert r["chosen"] == r["ranking"][0] == min(r["selection"], key=r["selection"].get)
+    for name in list(r["selection"])[:3]:
+        psi, A, B = cands[0][name]
+        one = KoopmanPolicy(psi, A, B, POLES[None], max_cond=1e8)
+        cfg = opts.train_config()
+        e3 = validation_errors(plant, one, POLES[None], [0], cfg)[0]
+        e4 = validation_errors(plant, one, POLES[None], [0], cfg, stream="selection", n_runs=4)[0]
+        assert e3 == pytest.approx(r["validation"][name], rel=1e-12)
+        assert r["selection"][name] == pytest.approx((3 * e3 + 4 * e4) / 7, rel=1e-12)
+    off = initial_policy(plant, [(POLES, 0)], DesignOptions(**dict(TINY, init_selection_runs=3)), {})[1][0]
+    assert off["selection"] == {} and off["chosen"] == min(off["validation"], key=off["validation"].get)
