@@ -154,8 +154,8 @@ def _probe_other_family(plant, jobs, options, report, candidates, results, resta
                           max_cond=options.max_cond)
     short = dataclasses.replace(options, max_epochs=min(options.max_epochs, options.probe_epochs))
     trial_results = _train(plant, trial, [jobs[j] for j, _ in probe], short)
-    wins = [i for i, (j, _) in enumerate(probe)
-            if trial_results[i].best_validation_error < results[j].best_validation_error]
+    wins = [i for i, (j, _) in enumerate(probe) if trial_results[i].best_epoch > 0
+            and trial_results[i].best_validation_error < results[j].best_validation_error]
     for i, (j, _) in enumerate(probe):
         epochs_trained[j] += trial_results[i].stop_epoch
     if wins:
@@ -231,7 +231,10 @@ def design_koopman(plant, jobs, options, *, cache):
         for i, j in enumerate(stuck):
             restarts[j] += 1
             epochs_trained[j] += retry_results[i].stop_epoch
-            if retry_results[i].best_validation_error < results[j].best_validation_error:
+            # A retry that never moved off its start is only a different start:
+            # the ranking (D17) already preferred the first one.
+            if (retry_results[i].best_epoch > 0
+                    and retry_results[i].best_validation_error < results[j].best_validation_error):
                 results[j] = retry_results[i]
                 report[j]["chosen"] = report[j]["ranking"][restarts[j]]
                 with torch.no_grad():
