@@ -117,6 +117,69 @@ def _train(plant, policy, jobs, options):
                                  callback=options.callback)
 
 
+def start_family(name):
+    """The model a start comes from: ``"sl x1.25"`` and ``"sl"`` are both ``"sl"`` (decision D16)."""
+    return name.split(" x")[0]
+
+
+def _probe_other_family(plant, jobs, options, report, candidates, results, restarts,
+                        epochs_trained, final, member):
+    """Train the best start of another model family briefly; keep it when it beats the result.
+
+    A start's validation error predicts its trained error poorly across
+    families (an SN fit and a linear model that start level can end a factor
+    of several apart), and which family is best varies with the seed's data.
+    So, per job, the best-ranked start whose family (:func:`start_family`)
+    differs from those already trained is trained for
+    ``options.probe_epochs`` epochs; if its best validation error is below
+    the job's result, it is trained on from there (at most
+    ``min(max_epochs, patience)`` more epochs) and replaces the result
+    (decision D16 of the README). Updates `results`, `report`,
+    `epochs_trained` and the parameters of `final` in place; returns, per
+    job, None or a dict (``start``, ``best_validation_error``, ``won``).
+    """
+    out = [None] * len(jobs)
+    if options.probe_epochs <= 0 or not candidates:
+        return out
+    probe = []
+    for j, r in enumerate(report):
+        tried = {start_family(n) for n in r["ranking"][:restarts[j] + 1]}
+        alt = next((n for n in r["ranking"] if start_family(n) not in tried), None)
+        if alt is not None and results[j].stop_reason != "interrupted":
+            probe.append((j, alt))
+    if not probe:
+        return out
+    psi, A, B = _stack([candidates[j][alt] for j, alt in probe])
+    trial = KoopmanPolicy(psi, A, B, np.stack([jobs[j][0] for j, _ in probe]),
+                          max_cond=options.max_cond)
+    short = dataclasses.replace(options, max_epochs=min(options.max_epochs, options.probe_epochs))
+    trial_results = _train(plant, trial, [jobs[j] for j, _ in probe], short)
+    wins = [i for i, (j, _) in enumerate(probe) if trial_results[i].best_epoch > 0
+            and trial_results[i].best_validation_error < results[j].best_validation_error]
+    for i, (j, _) in enumerate(probe):
+        epochs_trained[j] += trial_results[i].stop_epoch
+    if wins:
+        # The winners go on from their best probe parameters (trial holds them);
+        # the continuation validates them first, so it can only improve on them.
+        more = dataclasses.replace(options, max_epochs=min(options.max_epochs, options.patience))
+        cont = trial.select(wins)
+        cont_results = _train(plant, cont, [jobs[probe[i][0]] for i in wins], more)
+        for w, i in enumerate(wins):
+            j, c = probe[i][0], cont_results[w]
+            epochs_trained[j] += c.stop_epoch
+            # The result is the continuation's (its history, epochs and best epoch);
+            # a win is progress by itself: it beat a result no worse than its own start.
+            results[j] = c
+            report[j]["chosen"] = probe[i][1]
+            with torch.no_grad():
+                for k in final.params:
+                    final.params[k][member[j]] = cont.params[k][w]
+    for i, (j, alt) in enumerate(probe):
+        out[j] = {"start": alt, "best_validation_error": float(trial_results[i].best_validation_error),
+                  "won": i in wins}
+    return out
+
+
 def design_koopman(plant, jobs, options, *, cache):
     """Controllers of the proposed method for each ``(poles, seed)`` job, trained as one batch.
 
@@ -125,7 +188,10 @@ def design_koopman(plant, jobs, options, *, cache):
     the paper's REINFORCE through the Ackermann layer, keeping the best
     validation parameters. A job whose training never improves on its start
     is trained again from its next-best start (``options.restarts``), and
-    a warning says when the result is still no better than its start.
+    a warning says when the result is still no better than its start. The
+    best start of another model family is then trained briefly and replaces
+    the result when it beats it (``options.probe_epochs``, decision D16;
+    ``info["probe"]``).
 
     Parameters
     ----------
@@ -165,13 +231,18 @@ def design_koopman(plant, jobs, options, *, cache):
         for i, j in enumerate(stuck):
             restarts[j] += 1
             epochs_trained[j] += retry_results[i].stop_epoch
-            if retry_results[i].best_validation_error < results[j].best_validation_error:
+            # A retry that never moved off its start is only a different start:
+            # the ranking (D17) already preferred the first one.
+            if (retry_results[i].best_epoch > 0
+                    and retry_results[i].best_validation_error < results[j].best_validation_error):
                 results[j] = retry_results[i]
                 report[j]["chosen"] = report[j]["ranking"][restarts[j]]
                 with torch.no_grad():
                     for k in merged.params:
                         merged.params[k][member[j]] = retry.params[k][i]
         final = merged
+    probes = _probe_other_family(plant, jobs, options, report, candidates, results, restarts,
+                                 epochs_trained, final, member)
     wall = time.perf_counter() - t0
     sn_fits = cache.get("sn_fits", {})
     out = []
@@ -182,10 +253,14 @@ def design_koopman(plant, jobs, options, *, cache):
                 "stop_reason": res.stop_reason, "best_epoch": res.best_epoch,
                 "n_skipped": res.n_skipped, "best_validation_error": res.best_validation_error,
                 "init": report[j]["chosen"], "init_validation": report[j]["validation"],
+                "init_selection": report[j].get("selection", {}),
                 "restarts": restarts[j], "epochs_trained": epochs_trained[j]}
+        if probes[j] is not None:
+            info["probe"] = probes[j]
         if fit is not None:
             info["sn_best_epoch"] = int(fit.best_epoch[0])
-        if res.best_epoch == 0 and res.stop_reason != "interrupted":
+        won = probes[j] is not None and probes[j]["won"]
+        if res.best_epoch == 0 and not won and res.stop_reason != "interrupted":
             info["flag"] = "no_progress"
             warnings.warn(f"design for poles {np.round(target, 4)} (seed {seed}): end-to-end "
                           f"training never improved on its start {report[j]['chosen']!r} "
