@@ -143,7 +143,7 @@ def _probe_other_family(plant, jobs, options, report, candidates, results, resta
         return out
     probe = []
     for j, r in enumerate(report):
-        tried = {start_family(n) for n in r["ranking"][:restarts[j] + 1]}
+        tried = {start_family(n) for n in r.get("tried", r["ranking"][:restarts[j] + 1])}
         alt = next((n for n in r["ranking"] if start_family(n) not in tried), None)
         if alt is not None and results[j].stop_reason != "interrupted":
             probe.append((j, alt))
@@ -187,7 +187,8 @@ def design_koopman(plant, jobs, options, *, cache):
     linear models (``options.init``, decision D12 of the README); training is
     the paper's REINFORCE through the Ackermann layer, keeping the best
     validation parameters. A job whose training never improves on its start
-    is trained again from its next-best start (``options.restarts``), and
+    is trained again from the best start of a model not tried yet
+    (``options.restarts``; a scaled gain of D15 counts as its model), and
     a warning says when the result is still no better than its start. The
     best start of another model family is then trained briefly and replaces
     the result when it beats it (``options.probe_epochs``, decision D16;
@@ -214,12 +215,26 @@ def design_koopman(plant, jobs, options, *, cache):
     member = list(range(len(jobs)))
     restarts = [0] * len(jobs)
     epochs_trained = [r.stop_epoch for r in results]
+    # A restart goes to the best-ranked start of a model not tried yet: the next in the
+    # ranking is mostly the same model at another gain (D15), which stalls alike.
+    tried = [[report[j]["ranking"][0]] if candidates and report[j]["ranking"] else []
+             for j in range(len(jobs))]
+
+    def next_start(j):
+        families = {start_family(n) for n in tried[j]}
+        return next((n for n in report[j]["ranking"] if start_family(n) not in families), None)
+
     for _ in range(options.restarts):
-        stuck = [j for j, r in enumerate(results) if r.best_epoch == 0
-                 and len(report[j]["ranking"]) > restarts[j] + 1]
-        if not stuck or not candidates:
+        if not candidates:
             break
-        nxt = [candidates[j][report[j]["ranking"][restarts[j] + 1]] for j in stuck]
+        stuck = [j for j, r in enumerate(results) if r.best_epoch == 0
+                 and next_start(j) is not None]
+        if not stuck:
+            break
+        names = [next_start(j) for j in stuck]
+        for j, name in zip(stuck, names):
+            tried[j].append(name)
+        nxt = [candidates[j][name] for j, name in zip(stuck, names)]
         psi, A, B = _stack(nxt)
         retry = KoopmanPolicy(psi, A, B, np.stack([jobs[j][0] for j in stuck]),
                               max_cond=options.max_cond)
@@ -236,11 +251,13 @@ def design_koopman(plant, jobs, options, *, cache):
             if (retry_results[i].best_epoch > 0
                     and retry_results[i].best_validation_error < results[j].best_validation_error):
                 results[j] = retry_results[i]
-                report[j]["chosen"] = report[j]["ranking"][restarts[j]]
+                report[j]["chosen"] = names[i]
                 with torch.no_grad():
                     for k in merged.params:
                         merged.params[k][member[j]] = retry.params[k][i]
         final = merged
+    for j in range(len(jobs)):
+        report[j]["tried"] = tried[j]
     probes = _probe_other_family(plant, jobs, options, report, candidates, results, restarts,
                                  epochs_trained, final, member)
     wall = time.perf_counter() - t0
@@ -254,7 +271,8 @@ def design_koopman(plant, jobs, options, *, cache):
                 "n_skipped": res.n_skipped, "best_validation_error": res.best_validation_error,
                 "init": report[j]["chosen"], "init_validation": report[j]["validation"],
                 "init_selection": report[j].get("selection", {}),
-                "restarts": restarts[j], "epochs_trained": epochs_trained[j]}
+                "restarts": restarts[j], "epochs_trained": epochs_trained[j],
+                "tried_starts": list(report[j].get("tried", []))}
         if probes[j] is not None:
             info["probe"] = probes[j]
         if fit is not None:

@@ -92,8 +92,9 @@ class DesignOptions:
         (default) switches the probe off; 400 is the setting measured there.
     restarts : int
         When training makes no progress on its start, train again from the
-        next-best start, this many times at most (our choice: 1), each time
-        for at most ``min(max_epochs, patience)`` epochs.
+        best-ranked start of a model not tried yet (a scaled gain, D15,
+        counts as its model), this many times at most (our choice: 1), each
+        time for at most ``min(max_epochs, patience)`` epochs.
     pathwise_lr : float
         Adam learning rate of the pathwise methods (our choice: 1e-3).
     pathwise_steps : int

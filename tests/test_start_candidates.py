@@ -151,3 +151,22 @@ def test_selection_runs_rank_the_leaders_on_all_runs():
         assert r["selection"][name] == pytest.approx((3 * e3 + 4 * e4) / 7, rel=1e-12)
     off = initial_policy(plant, [(POLES, 0)], DesignOptions(**dict(TINY, init_selection_runs=3)), {})[1][0]
     assert off["selection"] == {} and off["chosen"] == min(off["validation"], key=off["validation"].get)
+
+
+def test_a_stalled_design_restarts_from_another_model():
+    """No progress (a learning rate too small to move) restarts from the best start of another model."""
+    plant = systems.vanderpol()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        c = design_pole_placement(plant, POLES, method="koopman", seed=0, lr=1e-300, restarts=1,
+                                  **TINY)
+    tried = c.info["tried_starts"]
+    assert c.info["restarts"] == 1 and len(tried) == 2
+    assert start_family(tried[0]) != start_family(tried[1])
+    v, sel = c.info["init_validation"], c.info["init_selection"]
+    ranking = (sorted(sel, key=lambda n: (sel[n], n))
+               + [n for n in sorted(v, key=lambda n: (v[n], n)) if n not in sel])
+    assert tried[0] == ranking[0]
+    assert tried[1] == next(n for n in ranking if start_family(n) != start_family(ranking[0]))
+    # The restart never moved either, so the first start stands and the design is flagged.
+    assert c.info["init"] == tried[0] and c.info.get("flag") == "no_progress"
