@@ -146,154 +146,75 @@ int kp_closed_loop(casadi_int N, casadi_int T, const casadi_real* x0, const casa
 """
 
 _DRIVER_LANES = r"""
-/* The closed loop of kp_closed_loop, KP_LANES runs at a time (cl_step_lanes). Same arguments and
-   outputs; bitwise the same numbers. A last partial group of two or more runs is padded with copies
-   of its first run, whose outputs go to scratch; a single last run takes the one-run driver. A group
-   whose state goes non-finite is run to its end, so that the reported run and step are those of
-   the one-run driver: the lowest such run, at its first non-finite step. */
-int kp_closed_loop_lanes(casadi_int N, casadi_int T, const casadi_real* x0, const casadi_real* ey,
-                         const casadi_real* eu, const casadi_real* theta, const casadi_int* pidx,
-                         casadi_real* X, casadi_real* Y, casadi_real* U, casadi_int* bad) {
-  enum { L = KP_LANES };
-  casadi_real xin[KP_NX * L], eyin[KP_NY * L], euin[KP_NU * L];
+/* Shared by the lane drivers. A group is runs g .. g + n_real - 1 in lanes 0 .. n_real - 1; a
+   last partial group is padded with copies of its first run, whose outputs go to scratch. */
+typedef struct {
+  casadi_real x[KP_NX * KP_LANES], ey[KP_NY * KP_LANES], eu[KP_NU * KP_LANES];
   casadi_real pad_x[KP_NX], pad_y[KP_NY], pad_u[KP_NU];
-  casadi_real* thin = (casadi_real*) malloc(sizeof(casadi_real) * KP_NTHETA * L);
-  if (!thin) return -1;
-  const casadi_real* in[4] = {xin, eyin, euin, thin};
-  casadi_real* res[3 * L];
-  casadi_int first[L];
-  casadi_int G = N - N % L;
-  if (N - G >= 2) G = N;             /* pad the last group */
-  for (casadi_int g = 0; g < G; g += L) {
-    int n_real = (int) (N - g < L ? N - g : L);
-    for (int l = 0; l < L; ++l) {
-      casadi_int r = g + (l < n_real ? l : 0);
-      if (l < n_real) memcpy(X + r * T * KP_NX, x0 + r * KP_NX, KP_NX * sizeof(casadi_real));
-      const casadi_real* th = theta + pidx[r] * KP_NTHETA;
-      for (int j = 0; j < KP_NTHETA; ++j) thin[j * L + l] = th[j];
-      first[l] = -1;
-    }
-    if (!ey) for (int j = 0; j < KP_NY * L; ++j) eyin[j] = 0;
-    if (!eu) for (int j = 0; j < KP_NU * L; ++j) euin[j] = 0;
-    int any_bad = 0;
-    for (casadi_int t = 0; t + 1 < T; ++t) {
-      for (int l = 0; l < L; ++l) {
-        int real = l < n_real;
-        casadi_int r = g + (real ? l : 0);
-        casadi_real* Xr = X + r * T * KP_NX;
-        const casadi_real* xt = Xr + t * KP_NX;
-        for (int j = 0; j < KP_NX; ++j) xin[j * L + l] = xt[j];
-        if (ey) { const casadi_real* e = ey + (r * T + t) * KP_NY;
-                  for (int j = 0; j < KP_NY; ++j) eyin[j * L + l] = e[j]; }
-        if (eu) { const casadi_real* e = eu + (r * (T - 1) + t) * KP_NU;
-                  for (int j = 0; j < KP_NU; ++j) euin[j * L + l] = e[j]; }
-        res[l] = real ? Xr + (t + 1) * KP_NX : pad_x;
-        res[L + l] = real ? Y + (r * T + t) * KP_NY : pad_y;
-        res[2 * L + l] = real ? U + (r * (T - 1) + t) * KP_NU : pad_u;
-      }
-      cl_step_lanes(in, res);
-      for (int l = 0; l < n_real; ++l)
-        if (first[l] < 0 && !kp_finite(res[l])) { first[l] = t; any_bad = 1; }
-    }
-    if (any_bad) {
-      free(thin);
-      for (int l = 0; l < n_real; ++l)
-        if (first[l] >= 0) { bad[0] = g + l; bad[1] = first[l]; return KP_NONFINITE; }
-    }
-  }
-  free(thin);
-  int flag = 0;
-  if (G < N) {
-    /* The last run, with its last measurement, by the one-run driver. */
-    flag = kp_closed_loop(N - G, T, x0 + G * KP_NX, ey ? ey + G * T * KP_NY : 0,
-                          eu ? eu + G * (T - 1) * KP_NU : 0, theta, pidx + G,
-                          X + G * T * KP_NX, Y + G * T * KP_NY, U + G * (T - 1) * KP_NU, bad);
-    if (flag == KP_NONFINITE) bad[0] += G;
-    if (flag) return flag;
-  }
-  kp_mem m; kp_work_fun works[1] = {meas_work};
-  if (kp_alloc(&m, works, 1)) return -1;
-  for (casadi_int r = 0; r < G && r < N && !flag; ++r) {
-    m.arg[0] = X + (r * T + T - 1) * KP_NX;
-    m.arg[1] = ey ? ey + (r * T + T - 1) * KP_NY : kp_zeros;
-    m.res[0] = Y + (r * T + T - 1) * KP_NY;
-    flag = meas(m.arg, m.res, m.iw, m.w, 0);
-  }
-  kp_free(&m);
-  return flag;
-}
-"""
+  casadi_real* theta;            /* (KP_NTHETA, KP_LANES), lane-major */
+  casadi_int first[KP_LANES];    /* first non-finite step of each lane, or -1 */
+  int any_bad;
+} kp_group;
 
-_DRIVER_SCORE = r"""
-/* The closed loop of kp_closed_loop, KP_LANES runs at a time, that also accumulates each run's
-   discounted score: S (N, NTHETA + 1) with S[r, :NTHETA] = sum_t gamma^(T-2-t) dmean_t/dtheta^T
-   (eu_t / sigma^2) and S[r, NTHETA] = sum_t gamma^(T-2-t) log N(u_t; mean_t, sigma^2) up to its
-   constant. c = (gamma, 1/sigma^2 per input). The last group is padded with copies of its first
-   run. Non-finite states are reported as by kp_closed_loop_lanes. */
-int kp_closed_loop_score(casadi_int N, casadi_int T, const casadi_real* x0, const casadi_real* ey,
-                         const casadi_real* eu, const casadi_real* theta, const casadi_int* pidx,
-                         const casadi_real* c, casadi_real* X, casadi_real* Y, casadi_real* U,
-                         casadi_real* S, casadi_int* bad) {
-  enum { L = KP_LANES, NS = KP_NTHETA + 1 };
-  casadi_real xin[KP_NX * L], eyin[KP_NY * L], euin[KP_NU * L], cin[(KP_NU + 1) * L];
-  casadi_real pad_x[KP_NX], pad_y[KP_NY], pad_u[KP_NU];
-  casadi_real* thin = (casadi_real*) malloc(sizeof(casadi_real) * (KP_NTHETA + 2 * NS) * L);
-  if (!thin) return -1;
-  casadi_real* Sa = thin + KP_NTHETA * L;
-  casadi_real* Sb = Sa + NS * L;
-  for (int j = 0; j <= KP_NU; ++j) for (int l = 0; l < L; ++l) cin[j * L + l] = c[j];
-  const casadi_real* in[6] = {xin, eyin, euin, thin, Sa, cin};
-  casadi_real* res[4 * L];
-  casadi_int first[L];
-  int flag = 0;
-  for (casadi_int g = 0; g < N; g += L) {
-    int n_real = (int) (N - g < L ? N - g : L);
-    for (int l = 0; l < L; ++l) {
-      casadi_int r = g + (l < n_real ? l : 0);
-      if (l < n_real) memcpy(X + r * T * KP_NX, x0 + r * KP_NX, KP_NX * sizeof(casadi_real));
-      const casadi_real* th = theta + pidx[r] * KP_NTHETA;
-      for (int j = 0; j < KP_NTHETA; ++j) thin[j * L + l] = th[j];
-      first[l] = -1;
-    }
-    for (int j = 0; j < NS * L; ++j) Sa[j] = 0;
-    if (!ey) for (int j = 0; j < KP_NY * L; ++j) eyin[j] = 0;
-    if (!eu) for (int j = 0; j < KP_NU * L; ++j) euin[j] = 0;
-    casadi_real* Scur = Sa;
-    casadi_real* Snext = Sb;
-    int any_bad = 0;
-    for (casadi_int t = 0; t + 1 < T; ++t) {
-      for (int l = 0; l < L; ++l) {
-        int real = l < n_real;
-        casadi_int r = g + (real ? l : 0);
-        casadi_real* Xr = X + r * T * KP_NX;
-        const casadi_real* xt = Xr + t * KP_NX;
-        for (int j = 0; j < KP_NX; ++j) xin[j * L + l] = xt[j];
-        if (ey) { const casadi_real* e = ey + (r * T + t) * KP_NY;
-                  for (int j = 0; j < KP_NY; ++j) eyin[j * L + l] = e[j]; }
-        if (eu) { const casadi_real* e = eu + (r * (T - 1) + t) * KP_NU;
-                  for (int j = 0; j < KP_NU; ++j) euin[j * L + l] = e[j]; }
-        res[l] = real ? Xr + (t + 1) * KP_NX : pad_x;
-        res[L + l] = real ? Y + (r * T + t) * KP_NY : pad_y;
-        res[2 * L + l] = real ? U + (r * (T - 1) + t) * KP_NU : pad_u;
-      }
-      in[4] = Scur;
-      res[3 * L] = Snext;
-      cl_score_lanes(in, res);
-      casadi_real* sw = Scur; Scur = Snext; Snext = sw;
-      for (int l = 0; l < n_real; ++l)
-        if (first[l] < 0 && !kp_finite(res[l])) { first[l] = t; any_bad = 1; }
-    }
-    if (any_bad) {
-      free(thin);
-      for (int l = 0; l < n_real; ++l)
-        if (first[l] >= 0) { bad[0] = g + l; bad[1] = first[l]; return KP_NONFINITE; }
-    }
-    for (int l = 0; l < n_real; ++l)
-      for (int j = 0; j < NS; ++j) S[(g + l) * NS + j] = Scur[j * L + l];
+/* Start a group: x0 into X, the lanes' parameters, zero noise where there is none. */
+static int kp_group_start(kp_group* q, casadi_int g, casadi_int N, casadi_int T,
+                          const casadi_real* x0, const casadi_real* ey, const casadi_real* eu,
+                          const casadi_real* theta, const casadi_int* pidx, casadi_real* X) {
+  int n_real = (int) (N - g < KP_LANES ? N - g : KP_LANES);
+  for (int l = 0; l < KP_LANES; ++l) {
+    casadi_int r = g + (l < n_real ? l : 0);
+    if (l < n_real) memcpy(X + r * T * KP_NX, x0 + r * KP_NX, KP_NX * sizeof(casadi_real));
+    const casadi_real* th = theta + pidx[r] * KP_NTHETA;
+    for (int j = 0; j < KP_NTHETA; ++j) q->theta[j * KP_LANES + l] = th[j];
+    q->first[l] = -1;
   }
-  free(thin);
+  if (!ey) for (int j = 0; j < KP_NY * KP_LANES; ++j) q->ey[j] = 0;
+  if (!eu) for (int j = 0; j < KP_NU * KP_LANES; ++j) q->eu[j] = 0;
+  q->any_bad = 0;
+  return n_real;
+}
+
+/* Step t of a group: gather x_t, ey_t, eu_t lane-major; res[0..3L) -> x_{t+1}, y_t, u_t. */
+static void kp_group_io(kp_group* q, casadi_int g, int n_real, casadi_int t, casadi_int T,
+                        const casadi_real* ey, const casadi_real* eu, casadi_real* X,
+                        casadi_real* Y, casadi_real* U, casadi_real** res) {
+  for (int l = 0; l < KP_LANES; ++l) {
+    int real = l < n_real;
+    casadi_int r = g + (real ? l : 0);
+    casadi_real* Xr = X + r * T * KP_NX;
+    const casadi_real* xt = Xr + t * KP_NX;
+    for (int j = 0; j < KP_NX; ++j) q->x[j * KP_LANES + l] = xt[j];
+    if (ey) { const casadi_real* e = ey + (r * T + t) * KP_NY;
+              for (int j = 0; j < KP_NY; ++j) q->ey[j * KP_LANES + l] = e[j]; }
+    if (eu) { const casadi_real* e = eu + (r * (T - 1) + t) * KP_NU;
+              for (int j = 0; j < KP_NU; ++j) q->eu[j * KP_LANES + l] = e[j]; }
+    res[l] = real ? Xr + (t + 1) * KP_NX : q->pad_x;
+    res[KP_LANES + l] = real ? Y + (r * T + t) * KP_NY : q->pad_y;
+    res[2 * KP_LANES + l] = real ? U + (r * (T - 1) + t) * KP_NU : q->pad_u;
+  }
+}
+
+/* After step t: note each real lane's first non-finite state. */
+static void kp_group_check(kp_group* q, int n_real, casadi_int t, casadi_real** res) {
+  for (int l = 0; l < n_real; ++l)
+    if (q->first[l] < 0 && !kp_finite(res[l])) { q->first[l] = t; q->any_bad = 1; }
+}
+
+/* At the end of a group: the lowest non-finite run and its first step, as the one-run driver
+   reports them (earlier groups were finite). */
+static int kp_group_report(const kp_group* q, casadi_int g, int n_real, casadi_int* bad) {
+  if (!q->any_bad) return 0;
+  for (int l = 0; l < n_real; ++l)
+    if (q->first[l] >= 0) { bad[0] = g + l; bad[1] = q->first[l]; return KP_NONFINITE; }
+  return 0;
+}
+
+/* y_{T-1} = h(x_{T-1}) + ey_{T-1} of runs 0 .. N-1. */
+static int kp_measure_last(casadi_int N, casadi_int T, const casadi_real* X,
+                           const casadi_real* ey, casadi_real* Y) {
   kp_mem m; kp_work_fun works[1] = {meas_work};
   if (kp_alloc(&m, works, 1)) return -1;
+  int flag = 0;
   for (casadi_int r = 0; r < N && !flag; ++r) {
     m.arg[0] = X + (r * T + T - 1) * KP_NX;
     m.arg[1] = ey ? ey + (r * T + T - 1) * KP_NY : kp_zeros;
@@ -302,6 +223,73 @@ int kp_closed_loop_score(casadi_int N, casadi_int T, const casadi_real* x0, cons
   }
   kp_free(&m);
   return flag;
+}
+
+/* The closed loop of kp_closed_loop, KP_LANES runs at a time (cl_step_lanes). Same arguments and
+   outputs; bitwise the same numbers. A group whose state goes non-finite is run to its end, so
+   that the reported run and step are those of the one-run driver. */
+int kp_closed_loop_lanes(casadi_int N, casadi_int T, const casadi_real* x0, const casadi_real* ey,
+                         const casadi_real* eu, const casadi_real* theta, const casadi_int* pidx,
+                         casadi_real* X, casadi_real* Y, casadi_real* U, casadi_int* bad) {
+  kp_group q;
+  q.theta = (casadi_real*) malloc(sizeof(casadi_real) * KP_NTHETA * KP_LANES);
+  if (!q.theta) return -1;
+  const casadi_real* in[4] = {q.x, q.ey, q.eu, q.theta};
+  casadi_real* res[3 * KP_LANES];
+  int flag = 0;
+  for (casadi_int g = 0; g < N && !flag; g += KP_LANES) {
+    int n_real = kp_group_start(&q, g, N, T, x0, ey, eu, theta, pidx, X);
+    for (casadi_int t = 0; t + 1 < T; ++t) {
+      kp_group_io(&q, g, n_real, t, T, ey, eu, X, Y, U, res);
+      cl_step_lanes(in, res);
+      kp_group_check(&q, n_real, t, res);
+    }
+    flag = kp_group_report(&q, g, n_real, bad);
+  }
+  free(q.theta);
+  return flag ? flag : kp_measure_last(N, T, X, ey, Y);
+}
+"""
+
+_DRIVER_SCORE = r"""
+/* kp_closed_loop_lanes that also accumulates each run's discounted score: S (N, NTHETA + 1) with
+   S[r, :NTHETA] = sum_t gamma^(T-2-t) dmean_t/dtheta^T (eu_t / sigma^2) and S[r, NTHETA] =
+   sum_t gamma^(T-2-t) log N(u_t; mean_t, sigma^2) up to its constant; c = (gamma, 1/sigma^2 per
+   input). */
+int kp_closed_loop_score(casadi_int N, casadi_int T, const casadi_real* x0, const casadi_real* ey,
+                         const casadi_real* eu, const casadi_real* theta, const casadi_int* pidx,
+                         const casadi_real* c, casadi_real* X, casadi_real* Y, casadi_real* U,
+                         casadi_real* S, casadi_int* bad) {
+  enum { L = KP_LANES, NS = KP_NTHETA + 1 };
+  kp_group q;
+  casadi_real cin[(KP_NU + 1) * L];
+  q.theta = (casadi_real*) malloc(sizeof(casadi_real) * (KP_NTHETA + 2 * NS) * L);
+  if (!q.theta) return -1;
+  casadi_real* Sa = q.theta + KP_NTHETA * L;
+  casadi_real* Sb = Sa + NS * L;
+  for (int j = 0; j <= KP_NU; ++j) for (int l = 0; l < L; ++l) cin[j * L + l] = c[j];
+  const casadi_real* in[6] = {q.x, q.ey, q.eu, q.theta, Sa, cin};
+  casadi_real* res[4 * L];
+  int flag = 0;
+  for (casadi_int g = 0; g < N && !flag; g += L) {
+    int n_real = kp_group_start(&q, g, N, T, x0, ey, eu, theta, pidx, X);
+    for (int j = 0; j < NS * L; ++j) Sa[j] = 0;
+    casadi_real* Scur = Sa;
+    casadi_real* Snext = Sb;
+    for (casadi_int t = 0; t + 1 < T; ++t) {
+      kp_group_io(&q, g, n_real, t, T, ey, eu, X, Y, U, res);
+      in[4] = Scur;
+      res[3 * L] = Snext;
+      cl_score_lanes(in, res);
+      casadi_real* sw = Scur; Scur = Snext; Snext = sw;
+      kp_group_check(&q, n_real, t, res);
+    }
+    flag = kp_group_report(&q, g, n_real, bad);
+    for (int l = 0; l < n_real && !flag; ++l)
+      for (int j = 0; j < NS; ++j) S[(g + l) * NS + j] = Scur[j * L + l];
+  }
+  free(q.theta);
+  return flag ? flag : kp_measure_last(N, T, X, ey, Y);
 }
 """
 
@@ -532,8 +520,21 @@ class FastSimulator:
         """
         if not self.layer_sizes:
             raise RuntimeError("this FastSimulator was built without a policy (layer_sizes)")
+        x0, theta, policy_index, ey, eu, X, Y, U = self._loop_arrays(x0, theta, T, policy_index,
+                                                                     ey, eu)
+        if self._lib is None:
+            return self._closed_loop_vm(x0, theta, T, policy_index, ey, eu, X, Y, U)
+        driver = self._lib.kp_closed_loop_lanes if self.lanes > 1 else self._lib.kp_closed_loop
+        bad = np.zeros(2, dtype=np.int64)
+        c = _compiled.as_c
+        self._check(driver(*self._loop_pointers(x0, theta, T, policy_index, ey, eu, X, Y, U),
+                           c(X, X.shape, "X"), c(Y, Y.shape, "Y"), c(U, U.shape, "U"),
+                           c(bad, (2,), "bad", np.int64)), "closed loop", bad)
+        return Y, U, X
+
+    def _loop_arrays(self, x0, theta, T, policy_index, ey, eu):
+        """Checked, contiguous inputs of the closed loop and its empty outputs X, Y, U."""
         p = self.plant
-        n, D, J = p.n_states, p.n_outputs, p.n_inputs
         x0 = np.ascontiguousarray(x0, dtype=np.float64)
         theta = np.ascontiguousarray(theta, dtype=np.float64)
         N = x0.shape[0]
@@ -542,26 +543,25 @@ class FastSimulator:
         if policy_index is None:
             policy_index = np.zeros(N, dtype=np.int64)
         policy_index = np.ascontiguousarray(policy_index, dtype=np.int64)
-        if policy_index.shape != (N,) or (N and (policy_index.min() < 0 or policy_index.max() >= theta.shape[0])):
-            raise ValueError(f"policy_index must have shape ({N},) with values in [0, {theta.shape[0]})")
+        if policy_index.shape != (N,) or (N and (policy_index.min() < 0
+                                                 or policy_index.max() >= theta.shape[0])):
+            raise ValueError(f"policy_index must have shape ({N},) with values in "
+                             f"[0, {theta.shape[0]})")
         ey = None if ey is None else np.ascontiguousarray(ey, dtype=np.float64)
         eu = None if eu is None else np.ascontiguousarray(eu, dtype=np.float64)
-        X = np.empty((N, T, n))
-        Y = np.empty((N, T, D))
-        U = np.empty((N, T - 1, J))
-        if self._lib is None:
-            return self._closed_loop_vm(x0, theta, T, policy_index, ey, eu, X, Y, U)
+        return (x0, theta, policy_index, ey, eu, np.empty((N, T, p.n_states)),
+                np.empty((N, T, p.n_outputs)), np.empty((N, T - 1, p.n_inputs)))
+
+    def _loop_pointers(self, x0, theta, T, pidx, ey, eu, X, Y, U):
+        """The leading arguments ``N, T, x0, ey, eu, theta, pidx`` of the compiled drivers."""
+        p = self.plant
+        n, D, J = p.n_states, p.n_outputs, p.n_inputs
+        N = x0.shape[0]
         c = _compiled.as_c
-        bad = np.zeros(2, dtype=np.int64)
-        driver = self._lib.kp_closed_loop_lanes if self.lanes > 1 else self._lib.kp_closed_loop
-        self._check(driver(
-            _ll(N), _ll(T), c(x0, (N, n), "x0"),
-            None if ey is None else c(ey, (N, T, D), "ey"),
-            None if eu is None else c(eu, (N, T - 1, J), "eu"),
-            c(theta, theta.shape, "theta"), c(policy_index, (N,), "policy_index", np.int64),
-            c(X, X.shape, "X"), c(Y, Y.shape, "Y"), c(U, U.shape, "U"),
-            c(bad, (2,), "bad", np.int64)), "closed loop", bad)
-        return Y, U, X
+        return (_ll(N), _ll(T), c(x0, (N, n), "x0"),
+                None if ey is None else c(ey, (N, T, D), "ey"),
+                None if eu is None else c(eu, (N, T - 1, J), "eu"),
+                c(theta, theta.shape, "theta"), c(pidx, (N,), "policy_index", np.int64))
 
     def closed_loop_score(self, x0, theta, T, gamma, sigma, policy_index=None, ey=None, eu=None):
         """:meth:`closed_loop` that also returns each run's discounted score function.
@@ -593,33 +593,16 @@ class FastSimulator:
         if not self.score:
             raise RuntimeError("this FastSimulator has no compiled score (build it with score=True "
                                "and a C compiler)")
-        p = self.plant
-        n, D, J = p.n_states, p.n_outputs, p.n_inputs
-        x0 = np.ascontiguousarray(x0, dtype=np.float64)
-        theta = np.ascontiguousarray(theta, dtype=np.float64)
-        N = x0.shape[0]
-        if theta.ndim != 2 or theta.shape[1] != self.n_theta:
-            raise ValueError(f"theta must have shape (P, {self.n_theta}), got {theta.shape}")
-        if policy_index is None:
-            policy_index = np.zeros(N, dtype=np.int64)
-        policy_index = np.ascontiguousarray(policy_index, dtype=np.int64)
-        if policy_index.shape != (N,) or (N and (policy_index.min() < 0 or policy_index.max() >= theta.shape[0])):
-            raise ValueError(f"policy_index must have shape ({N},) with values in [0, {theta.shape[0]})")
+        x0, theta, policy_index, ey, eu, X, Y, U = self._loop_arrays(x0, theta, T, policy_index,
+                                                                     ey, eu)
+        J = self.plant.n_inputs
         sigma = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (J,))
         c_arr = np.ascontiguousarray(np.concatenate([[float(gamma)], 1.0 / sigma ** 2]))
-        ey = None if ey is None else np.ascontiguousarray(ey, dtype=np.float64)
-        eu = None if eu is None else np.ascontiguousarray(eu, dtype=np.float64)
-        X = np.empty((N, T, n))
-        Y = np.empty((N, T, D))
-        U = np.empty((N, T - 1, J))
-        S = np.empty((N, self.n_theta + 1))
+        S = np.empty((x0.shape[0], self.n_theta + 1))
         c = _compiled.as_c
         bad = np.zeros(2, dtype=np.int64)
         self._check(self._lib.kp_closed_loop_score(
-            _ll(N), _ll(T), c(x0, (N, n), "x0"),
-            None if ey is None else c(ey, (N, T, D), "ey"),
-            None if eu is None else c(eu, (N, T - 1, J), "eu"),
-            c(theta, theta.shape, "theta"), c(policy_index, (N,), "policy_index", np.int64),
+            *self._loop_pointers(x0, theta, T, policy_index, ey, eu, X, Y, U),
             c(c_arr, (J + 1,), "c"), c(X, X.shape, "X"), c(Y, Y.shape, "Y"), c(U, U.shape, "U"),
             c(S, S.shape, "S"), c(bad, (2,), "bad", np.int64)), "closed loop", bad)
         return Y, U, X, S
