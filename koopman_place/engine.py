@@ -516,12 +516,9 @@ class _TrainState:
         self.sigma = config.resolved_sigma(plant)
         self.sigma_t = torch.as_tensor(self.sigma, dtype=torch.float64)
         self.discount = config.gamma ** torch.arange(T - 2, -1, -1, dtype=torch.float64)
-        self.sim = fast_simulator(plant, policy.layer_sizes)
-        if config.score == "compiled":
-            scored = fast_simulator(plant, policy.layer_sizes, score=True)
-            self.score_sim = scored if scored.score else None
-        else:
-            self.score_sim = None
+        # One compiled library serves the validation runs and, with the score, the training runs.
+        self.sim = fast_simulator(plant, policy.layer_sizes, score=config.score == "compiled")
+        self.score_sim = self.sim if self.sim.score else None
         self.train_rngs = run_rngs(seeds, "train")
         self.x0_val, self.ey_val, _ = _draw(plant, run_rngs(seeds, "validation"),
                                             config.n_validation, T)
