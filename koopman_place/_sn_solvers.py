@@ -9,7 +9,7 @@ import types
 import numpy as np
 import torch
 from .nn import mlp_forward
-from .optim import BatchedAdam
+from .optim import BatchedAdam, select_policies
 
 
 def _windows(Y, U, L):
@@ -497,7 +497,7 @@ def _train_adam_autograd(params, n_psi, data, seeds, config):
             m = torch.from_numpy(improved)
             with torch.no_grad():
                 for b, p in zip(best, params):
-                    b.copy_(torch.where(m.view((-1,) + (1,) * (p.dim() - 1)), p, b))
+                    b.copy_(select_policies(m, p, b))
         active &= (epoch + 1 - best_epoch) < config.patience
         if not active.any():
             break
@@ -755,7 +755,7 @@ def _train_adam_segments(params, n_psi, data, seeds, config):
             m = torch.from_numpy(improved)
             with torch.no_grad():
                 for b, p in zip(best, params):
-                    b.copy_(torch.where(m.view((-1,) + (1,) * (p.dim() - 1)), p, b))
+                    b.copy_(select_policies(m, p, b))
         run_best[:, epoch + 1] = best_val
         active &= ~_stalled(run_best, epoch + 1, config)
         if not active.any():

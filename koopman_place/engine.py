@@ -33,7 +33,7 @@ from .dmd import (
     hankel_dmd_eigvals,
 )
 from .nn import batch_of_two, flatten_layers, mlp_forward
-from .optim import BatchedAdam
+from .optim import BatchedAdam, select_policies
 from .simulator import fast_simulator
 
 __all__ = ["TrainConfig", "TrainResult", "train_policy_gradient",
@@ -629,8 +629,7 @@ class _TrainState:
             mask = torch.from_numpy(improved)
             with torch.no_grad():
                 # One list assignment, so an interrupt never leaves a half-updated best.
-                self.best[:] = [torch.where(mask.view((-1,) + (1,) * (p.dim() - 1)), p, b)
-                                for b, p in zip(self.best, self.params)]
+                self.best[:] = [select_policies(mask, p, b) for b, p in zip(self.best, self.params)]
         stale = self.active & (epoch - self.best_epoch >= cfg.patience) & (epoch > 0)
         self.stop_reason[stale] = "patience"
         self.stop_epoch[stale] = epoch

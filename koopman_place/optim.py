@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-__all__ = ["BatchedAdam"]
+__all__ = ["BatchedAdam", "select_policies"]
 
 
 class BatchedAdam:
@@ -81,3 +81,13 @@ class BatchedAdam:
     def zero_grad(self):
         for p in self.params:
             p.grad = None
+
+
+def select_policies(mask, a, b):
+    """Per policy (the leading dimension), `a` where `mask` is True and `b` elsewhere.
+
+    Keeps the best parameters of a batch of policies (``select_policies(improved,
+    params, best)``) or returns some of them to their best; `mask` is a bool
+    tensor of shape ``(P,)``.
+    """
+    return torch.where(mask.view((-1,) + (1,) * (a.dim() - 1)), a, b)

@@ -21,7 +21,7 @@ import torch
 from ._validation import check_pole_batch
 from .dmd_loss import eigenvalue_loss
 from .engine import TrainResult, _draw, _errors, run_rngs
-from .optim import BatchedAdam
+from .optim import BatchedAdam, select_policies
 from .pathwise import adjoint_simulator, closed_loop_torch, flatten_layers_torch
 
 __all__ = ["PathwiseConfig", "koopman_policy_from_sl", "train_pathwise"]
@@ -199,8 +199,7 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
             best_step[improved] = step
             mask = torch.from_numpy(improved)
             with torch.no_grad():
-                best[:] = [torch.where(mask.view((-1,) + (1,) * (p.dim() - 1)), p, b)
-                           for b, p in zip(best, params)]
+                best[:] = [select_policies(mask, p, b) for b, p in zip(best, params)]
         if config.backtrack is not None:
             back = np.zeros(P, dtype=bool)
             # A non-finite validation error is a cliff as well.
@@ -209,7 +208,7 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
                 mask = torch.from_numpy(back)
                 with torch.no_grad():
                     for b, p in zip(best, params):
-                        p.copy_(torch.where(mask.view((-1,) + (1,) * (p.dim() - 1)), b, p))
+                        p.copy_(select_policies(mask, b, p))
                 opt.m[back] = 0.0
                 opt.v[back] = 0.0
                 opt.steps[back] = 0.0
