@@ -10,6 +10,7 @@ import numpy as np
 import torch
 from .nn import mlp_forward
 from .optim import BatchedAdam, select_policies
+from ._sn_kernel import CompiledSNEpoch, sn_kernel
 
 
 def _windows(Y, U, L):
@@ -419,6 +420,22 @@ def _fit_one_adam(theta, Ytr, Utr, Yva, Uva, seed, config, D, K, J, H):
     best, best_val, best_epoch = theta[0].copy(), np.inf, 0
     hist_tr, hist_va = [], []
     shuffle = np.random.default_rng([seed, 13])
+    lib = sn_kernel(D, K, J, H, L, config.weights) if config.kernel == "compiled" else None
+    if lib is not None:
+        # The same minibatches and Adam, one C call per epoch (decision D20).
+        fast = CompiledSNEpoch(lib, Ytr, Utr, theta[0], opt._c1, opt._c2)
+        for epoch in range(config.max_epochs):
+            order = shuffle.permutation(n_windows)[:n_steps * batch].reshape(n_steps, batch)
+            train_loss = fast.epoch(order)
+            val = f_va()
+            hist_tr.append(train_loss / n_steps)
+            hist_va.append(val)
+            if val < best_val:
+                best_val, best_epoch = val, epoch + 1
+                best[:] = theta[0]
+            if epoch + 1 - best_epoch >= config.patience:
+                break
+        return best, best_val, best_epoch, np.array(hist_tr), np.array(hist_va)
     gflat = grad[0]
     # Point-major rows, so that one `take` per epoch lays out every minibatch of
     # the epoch contiguously, in the order _SNGradient reads it.

@@ -132,6 +132,15 @@ class AutoencoderConfig:
         epochs (our choice: 1e-3). 0 turns the rule off.
     validation_fraction : float
         Share of the sequences held out for early stopping (our choice: 0.2).
+    kernel : {"compiled", "numpy"}
+        How ``"adam"`` computes its minibatch steps (decision D20 of the
+        README). ``"compiled"`` (default): a whole epoch (every minibatch's
+        loss, gradient and Adam step) in one call of generated C, eight
+        windows per vector instruction; it needs a C compiler and falls back to
+        ``"numpy"`` without one. ``"numpy"``: the hand-written numpy/torch
+        gradient, one call per operation. The two agree to rounding (the
+        gradient is summed over the windows in another order), not to the
+        last bit. Other solvers ignore it.
 
     Raises
     ------
@@ -160,6 +169,7 @@ class AutoencoderConfig:
     patience: int = 20
     tol: float = 1e-3
     validation_fraction: float = 0.2
+    kernel: str = "compiled"
 
     @property
     def resolved_lr(self):
@@ -206,6 +216,8 @@ class AutoencoderConfig:
             raise ValueError(f"AutoencoderConfig.weights must be finite, >= 0 and not all 0, "
                              f"got {weights!r}")
         self.weights = weights
+        if self.kernel not in ("compiled", "numpy"):
+            raise ValueError(f"AutoencoderConfig.kernel must be 'compiled' or 'numpy', got {self.kernel!r}")
         if self.solver not in _SOLVERS:
             raise ValueError(f"AutoencoderConfig.solver must be one of {_SOLVERS}, got {self.solver!r}")
 

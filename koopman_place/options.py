@@ -122,6 +122,11 @@ class DesignOptions:
         Where the REINFORCE gradient is computed (koopman, rl): accumulated
         by the compiled rollout (default) or by a second pass in torch; the
         same gradient to rounding (see :class:`koopman_place.engine.TrainConfig`).
+    sn_kernel : {"compiled", "numpy"}
+        How the SN fit computes its minibatch Adam steps (decision D20 of the
+        README): one generated C call per epoch (default), or the numpy/torch
+        gradient; the same fit to rounding (see
+        :class:`koopman_place.identification.AutoencoderConfig`).
     progress : bool or None
         Show a progress bar with an ETA during training; None (default):
         only when standard error is a terminal.
@@ -186,6 +191,7 @@ class DesignOptions:
     operating_point: object = None
     data_integrator: str = "fast"
     score: str = "compiled"
+    sn_kernel: str = "compiled"
     progress: object = None
     callback: object = None
 
@@ -286,6 +292,8 @@ class DesignOptions:
                              f"got {self.data_integrator!r}")
         if self.score not in ("compiled", "torch"):
             raise ValueError(f"score must be 'compiled' or 'torch', got {self.score!r}")
+        if self.sn_kernel not in ("compiled", "numpy"):
+            raise ValueError(f"sn_kernel must be 'compiled' or 'numpy', got {self.sn_kernel!r}")
         if self.progress is not None and not isinstance(self.progress, (bool, np.bool_)):
             raise TypeError(f"progress must be a bool or None, got {type(self.progress).__name__}")
         if self.callback is not None and not callable(self.callback):
@@ -312,7 +320,8 @@ class DesignOptions:
     def autoencoder_config(self, K):
         return AutoencoderConfig(K=K, hidden=self.hidden, horizon=self.horizon,
                                  weights=tuple(self.loss_weights), max_epochs=self.pretrain_epochs,
-                                 patience=self.pretrain_patience, batch_size=self.sn_batch_size)
+                                 patience=self.pretrain_patience, batch_size=self.sn_batch_size,
+                                 kernel=self.sn_kernel)
 
     def to_json(self):
         d = dataclasses.asdict(self)

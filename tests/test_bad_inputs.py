@@ -58,6 +58,7 @@ OPTION_CASES = [
     # (options, exception, pattern naming the argument)
     ({"pretrain_epochs": 0}, ValueError, "pretrain_epochs"),
     ({"score": "autograd"}, ValueError, "score"),
+    ({"sn_kernel": "fortran"}, ValueError, "sn_kernel"),
     ({"horizon": 0}, ValueError, "horizon"),
     ({"sn_batch_size": 0}, ValueError, "sn_batch_size"),
     ({"hidden": 0}, ValueError, "hidden"),

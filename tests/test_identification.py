@@ -8,6 +8,7 @@ from koopman_place._sn_solvers import (_FlatAdam, _losses, _point_major, _segmen
                                       _sequence_losses, _SNGradient, _SNSequenceLoss,
                                       _theta_layout, _to_theta, _window_arrays, _windows)
 from koopman_place.identification import AutoencoderConfig, fit_koopman_autoencoder
+from koopman_place._sn_kernel import CompiledSNEpoch, sn_kernel
 from koopman_place.nn import mlp_init
 from koopman_place.optim import BatchedAdam
 
@@ -152,6 +153,7 @@ def test_early_stop_triggers_and_keeps_the_best_parameters():
     ("weights", ("a", 1, 1), TypeError), ("lr", "fast", TypeError), ("lr", 0.0, ValueError),
     ("lr", float("nan"), ValueError), ("tol", -1.0, ValueError),
     ("validation_fraction", 1.0, ValueError), ("solver", "sgd", ValueError),
+    ("kernel", "cuda", ValueError),
 ])
 def test_bad_config_values_name_the_field(field, value, exc):
     with pytest.raises(exc, match=field):
@@ -201,6 +203,17 @@ def test_hand_written_loss_and_gradient_equal_autograd(D, K, J, H, L, weights):
     f_val = _SNGradient(yw.shape[1], D, K, J, H, L, weights, theta)
     assert f_val(X[0], Uw[0], torch.from_numpy(X[0]), grad=False) == loss
     np.testing.assert_allclose(_SNSequenceLoss(Y, U, L, weights, theta, D, K, J, H)(), ref.item(), rtol=1e-12)
+    # The compiled kernel (D20), on every window and on a partial group of windows in another order.
+    lib = sn_kernel(D, K, J, H, L, weights)
+    if lib is None:
+        pytest.skip("no C compiler")
+    kern = CompiledSNEpoch(lib, Y, U, theta[0], [1.0], [1.0])
+    c_loss, c_grad = kern.loss_and_grad(np.arange(yw.shape[1]))
+    np.testing.assert_allclose(c_loss, ref.item(), rtol=1e-12)
+    np.testing.assert_allclose(c_grad, ref_grad[0], rtol=0, atol=1e-12 * np.abs(ref_grad).max())
+    sub = np.random.default_rng(0).permutation(yw.shape[1])[:11]
+    ref_sub = _losses(psi, dec, params[8], params[9], yw[:, sub], uw[:, sub], weights)
+    np.testing.assert_allclose(kern.loss_and_grad(sub)[0], ref_sub.item(), rtol=1e-12)
 
 
 def test_flat_adam_equals_batched_adam_to_the_bit():
@@ -231,6 +244,41 @@ def test_adam_equals_the_autograd_adam_on_a_short_fit():
     for key in ("train_loss", "validation_loss"):
         np.testing.assert_allclose(new.history[key], old.history[key], rtol=1e-10)
     np.testing.assert_allclose(new.validation_loss, old.validation_loss, rtol=1e-10)
+
+
+def test_compiled_epoch_equals_the_numpy_kernel_to_rounding():
+    import systems
+    Y, U = systems.duffing().random_control_data(30, 80, seed=3)
+    cfg = dict(max_epochs=30, batch_size=100, patience=5)
+    fits = [fit_koopman_autoencoder(Y, U, [4], AutoencoderConfig(kernel=k, **cfg))
+            for k in ("compiled", "numpy")]
+    new, old = fits
+    if sn_kernel(2, 2, 1, 8, 4, (1.0, 1.0, 1.0)) is None:
+        pytest.skip("no C compiler")
+    np.testing.assert_array_equal(new.best_epoch, old.best_epoch)
+    for key in ("train_loss", "validation_loss"):
+        np.testing.assert_allclose(new.history[key], old.history[key], rtol=1e-10)
+    for a, b in zip(new.psi_layers + new.decoder_layers + [(new.A, new.B)],
+                    old.psi_layers + old.decoder_layers + [(old.A, old.B)]):
+        for x, y in zip(a, b):
+            np.testing.assert_allclose(x.numpy(), y.numpy(), rtol=0, atol=1e-9)
+
+
+def test_compiled_epoch_skips_a_step_that_is_not_finite():
+    D, K, J, H, L = 2, 2, 1, 8, 4
+    lib = sn_kernel(D, K, J, H, L, (1.0, 1.0, 1.0))
+    if lib is None:
+        pytest.skip("no C compiler")
+    rng = np.random.default_rng(1)
+    Y, U = rng.standard_normal((2, 20, D)), rng.standard_normal((2, 19, J))
+    theta = _to_theta(_model_params(D, K, J, H, seed=3), D, K, J, H)[0]
+    before = theta.copy()
+    kern = CompiledSNEpoch(lib, Y, U, theta, [1e-3] * 4, [1.0] * 4)
+    Y[0, 3, 0] = np.inf
+    # Windows 0..3 of sequence 0 hold the infinite sample; 20.. (sequence 1) do not.
+    loss = kern.epoch(np.array([[0, 1], [16, 17]]))
+    assert not np.isfinite(loss) and kern.taken[0] == 1 and np.isfinite(theta).all()
+    assert not np.array_equal(theta, before)
 
 
 def test_adam_keeps_the_layout_of_the_parameters():
