@@ -414,7 +414,6 @@ def _fit_one_adam(theta, Ytr, Utr, Yva, Uva, seed, config, D, K, J, H):
     n_windows = X_tr.shape[0]
     batch = min(config.batch_size, n_windows)
     n_steps = max(1, n_windows // batch)
-    f_tr = _SNGradient(batch, D, K, J, H, L, config.weights, theta, grad)
     f_va = _SNSequenceLoss(Yva, Uva, L, config.weights, theta, D, K, J, H)
     opt = _FlatAdam(theta, config.resolved_lr, n_table=config.max_epochs * n_steps)
     best, best_val, best_epoch = theta[0].copy(), np.inf, 0
@@ -424,18 +423,29 @@ def _fit_one_adam(theta, Ytr, Utr, Yva, Uva, seed, config, D, K, J, H):
     if lib is not None:
         # The same minibatches and Adam, one C call per epoch (decision D20).
         fast = CompiledSNEpoch(lib, Ytr, Utr, theta[0], opt._c1, opt._c2)
-        for epoch in range(config.max_epochs):
-            order = shuffle.permutation(n_windows)[:n_steps * batch].reshape(n_steps, batch)
-            train_loss = fast.epoch(order)
-            val = f_va()
-            hist_tr.append(train_loss / n_steps)
-            hist_va.append(val)
-            if val < best_val:
-                best_val, best_epoch = val, epoch + 1
-                best[:] = theta[0]
-            if epoch + 1 - best_epoch >= config.patience:
-                break
-        return best, best_val, best_epoch, np.array(hist_tr), np.array(hist_va)
+
+        def run_epoch():
+            return fast.epoch(shuffle.permutation(n_windows)[:n_steps * batch].reshape(n_steps, batch))
+    else:
+        run_epoch = _numpy_epochs(theta, grad, opt, X_tr, U_tr, shuffle, batch, n_steps, config, D, K, J, H)
+    for epoch in range(config.max_epochs):
+        train_loss = run_epoch()
+        val = f_va()
+        hist_tr.append(train_loss / n_steps)
+        hist_va.append(val)
+        if val < best_val:
+            best_val, best_epoch = val, epoch + 1
+            best[:] = theta[0]
+        if epoch + 1 - best_epoch >= config.patience:
+            break
+    return best, best_val, best_epoch, np.array(hist_tr), np.array(hist_va)
+
+
+def _numpy_epochs(theta, grad, opt, X_tr, U_tr, shuffle, batch, n_steps, config, D, K, J, H):
+    """An epoch of minibatch steps by :class:`_SNGradient` (``kernel="numpy"``); returns the loss sum."""
+    L = config.horizon
+    n_windows = X_tr.shape[0]
+    f_tr = _SNGradient(batch, D, K, J, H, L, config.weights, theta, grad)
     gflat = grad[0]
     # Point-major rows, so that one `take` per epoch lays out every minibatch of
     # the epoch contiguously, in the order _SNGradient reads it.
@@ -443,7 +453,8 @@ def _fit_one_adam(theta, Ytr, Utr, Yva, Uva, seed, config, D, K, J, H):
     U_rows = np.ascontiguousarray(U_tr.transpose(1, 0, 2)).reshape(-1, J)
     x_off = (np.arange(L + 1) * n_windows)[None, :, None]
     u_off = (np.arange(L) * n_windows)[None, :, None]
-    for epoch in range(config.max_epochs):
+
+    def run_epoch():
         order = shuffle.permutation(n_windows)[:n_steps * batch].reshape(n_steps, 1, batch)
         Xe = np.take(X_rows, (order + x_off).reshape(-1), axis=0).reshape(n_steps, (L + 1) * batch, D + 1)
         Ue = np.take(U_rows, (order + u_off).reshape(-1), axis=0).reshape(n_steps, L, batch, J)
@@ -454,15 +465,8 @@ def _fit_one_adam(theta, Ytr, Utr, Yva, Uva, seed, config, D, K, J, H):
             if math.isfinite(loss + np.add.reduce(gflat)):
                 opt.step(grad)
             train_loss += loss
-        val = f_va()
-        hist_tr.append(train_loss / n_steps)
-        hist_va.append(val)
-        if val < best_val:
-            best_val, best_epoch = val, epoch + 1
-            best[:] = theta[0]
-        if epoch + 1 - best_epoch >= config.patience:
-            break
-    return best, best_val, best_epoch, np.array(hist_tr), np.array(hist_va)
+        return train_loss
+    return run_epoch
 
 
 def _train_adam_autograd(params, n_psi, data, seeds, config):
