@@ -262,7 +262,7 @@ class AutoencoderFit:
                               {k: v[idx.numpy()] for k, v in self.history.items()})
 
 
-def fit_koopman_autoencoder(Y, U, seeds, config=None):
+def fit_koopman_autoencoder(Y, U, seeds, config=None, split_seeds=None):
     """Fit ``P`` Koopman autoencoders side by side (the SN identification).
 
     Parameters
@@ -272,8 +272,13 @@ def fit_koopman_autoencoder(Y, U, seeds, config=None):
         data set is shared by all fits).
     U : array_like, shape (P, N, T-1, J) or (N, T-1, J)
     seeds : sequence of int
-        One per fit: initialisation and train/validation split.
+        One per fit: initialisation, minibatch order and (unless
+        `split_seeds` is given) the train/validation split.
     config : AutoencoderConfig, optional
+    split_seeds : sequence of int, optional
+        One per fit: the seed of its train/validation split (default:
+        `seeds`). Fits of the same data with the same split seed hold out
+        the same sequences, so their held-out losses compare.
 
     Returns
     -------
@@ -328,7 +333,10 @@ def fit_koopman_autoencoder(Y, U, seeds, config=None):
     Yn = torch.from_numpy(np.ascontiguousarray((Y - mu[:, None, None]) / sd[:, None, None]))
     Ut = torch.from_numpy(np.ascontiguousarray(U))
 
-    perms = np.stack([np.random.default_rng([s, 7]).permutation(N) for s in seeds])
+    split_seeds = seeds if split_seeds is None else [int(s) for s in np.atleast_1d(split_seeds)]
+    if len(split_seeds) != P:
+        raise ValueError(f"split_seeds must hold one seed per fit ({P}), got {len(split_seeds)}")
+    perms = np.stack([np.random.default_rng([s, 7]).permutation(N) for s in split_seeds])
     tr_idx = torch.from_numpy(perms[:, n_val:])
     va_idx = torch.from_numpy(perms[:, :n_val])
     ar = torch.arange(P)[:, None]
@@ -415,7 +423,11 @@ def identification_data(plant, seeds, n_sequences=100, T=200, integrator="fast")
     return np.stack(Ys), np.stack(Us)
 
 
-def identify_sn(plant, seeds, K, options):
+# Initialisation seed of restart k of the SN fit of seed s: s + k * _RESTART_STRIDE.
+_RESTART_STRIDE = 100_003
+
+
+def identify_sn(plant, seeds, K, options, restarts=(0,)):
     """SN identification of `plant` for each seed, batched: an :class:`AutoencoderFit`.
 
     The data of seed ``s`` is :func:`identification_data` of that seed with
@@ -428,7 +440,17 @@ def identify_sn(plant, seeds, K, options):
     K : int
         Latent dimension (the number of target poles).
     options : koopman_place.DesignOptions
+    restarts : sequence of int, optional
+        Restart numbers ``k``: each seed's data is fitted once per ``k``, from
+        the initialisation of seed ``s + k * 100003`` and with the split of
+        seed ``s`` (decision D21 of the README). Restart 0 is the fit of seed
+        ``s`` itself. Fits come seed-major: ``len(restarts)`` per seed.
     """
+    restarts = [int(k) for k in restarts]
     Y, U = identification_data(plant, seeds, options.n_sequences, options.T,
                                integrator=options.data_integrator)
-    return fit_koopman_autoencoder(Y, U, seeds, options.autoencoder_config(K))
+    R = len(restarts)
+    return fit_koopman_autoencoder(np.repeat(Y, R, axis=0), np.repeat(U, R, axis=0),
+                                   [s + k * _RESTART_STRIDE for s in seeds for k in restarts],
+                                   options.autoencoder_config(K),
+                                   split_seeds=[s for s in seeds for _ in restarts])

@@ -27,20 +27,54 @@ __all__ = ["design_koopman", "design_pathwise", "sn_fits_for", "koopman_policy_f
            "initial_policy", "model_based_candidate", "METHOD", "PATHWISE"]
 
 
-def sn_fits_for(plant, jobs, options, cache):
-    """The SN fit of every job's seed, fitted once per seed and kept in ``cache["sn_fits"]``."""
-    sn_fits = cache.setdefault("sn_fits", {})
+def sn_fits_for(plant, jobs, options, cache, restarts=1):
+    """The SN fit of every job's seed, fitted once per seed and kept in the cache.
+
+    With ``restarts == 1`` (the paper's single fit) the fits live in
+    ``cache["sn_fits"]``. With more, each seed's data is also fitted from
+    ``restarts - 1`` further initialisations with the same held-out
+    sequences, and the fit of least held-out loss is kept in
+    ``cache[sn_cache_key(restarts)]`` (decision D21); the first fit is the
+    single fit, shared with ``cache["sn_fits"]``.
+    """
     K = len(jobs[0][0])
+    single = cache.setdefault("sn_fits", {})
+    key = sn_cache_key(restarts)
+    sn_fits = cache.setdefault(key, {})
     missing = sorted({s for _, s in jobs if s not in sn_fits})
-    if missing:
+    if missing and restarts == 1:
         fit = identify_sn(plant, missing, K, options)
         for j, s in enumerate(missing):
             sn_fits[s] = fit.select([j])
+    elif missing:
+        # The single fit, when already made (by the SN baseline, or given), is restart 0.
+        have = [s for s in missing if s in single]
+        for group, ks in ((have, range(1, restarts)), ([s for s in missing if s not in single],
+                                                        range(restarts))):
+            if not group:
+                continue
+            ks = list(ks)
+            fit = identify_sn(plant, group, K, options, restarts=ks)
+            for j, s in enumerate(group):
+                fits = [fit.select([j * len(ks) + i]) for i in range(len(ks))]
+                if ks[0] == 0:
+                    single[s] = fits[0]
+                else:
+                    fits.insert(0, single[s])
+                losses = [float(f.validation_loss[0]) for f in fits]
+                best = fits[int(np.argmin(losses))]
+                sn_fits[s] = dataclasses.replace(best, history={
+                    **best.history, "restart_validation_loss": np.array(losses)})
     for _, s in jobs:
         if sn_fits[s].A.shape[-1] != K:
             raise ValueError(f"the SN fit given for seed {s} has K = {sn_fits[s].A.shape[-1]}, "
                              f"but {K} poles were asked for")
     return sn_fits
+
+
+def sn_cache_key(restarts):
+    """Where :func:`sn_fits_for` keeps the fits of `restarts` restarts in a design cache."""
+    return "sn_fits" if restarts == 1 else f"sn_fits_best_of_{restarts}"
 
 
 def koopman_policy_from_fits(jobs, sn_fits, options):
@@ -85,7 +119,8 @@ def initial_policy(plant, jobs, options, cache, extra=None):
     named ``"linearize"``) joins the candidates; it is ignored with
     ``init == "sn"``.
     """
-    sn_fits = sn_fits_for(plant, jobs, options, cache) if options.init in ("select", "sn") else {}
+    sn_fits = (sn_fits_for(plant, jobs, options, cache, restarts=options.sn_restarts)
+               if options.init in ("select", "sn") else {})
     if options.init == "sn":
         policy = koopman_policy_from_fits(jobs, sn_fits, options)
         return policy, [{"chosen": "sn", "ranking": ["sn"], "validation": {}} for _ in jobs], []
@@ -261,7 +296,7 @@ def design_koopman(plant, jobs, options, *, cache):
     probes = _probe_other_family(plant, jobs, options, report, candidates, results, restarts,
                                  epochs_trained, final, member)
     wall = time.perf_counter() - t0
-    sn_fits = cache.get("sn_fits", {})
+    sn_fits = cache.get(sn_cache_key(options.sn_restarts), {})
     out = []
     for j, ((target, seed), res) in enumerate(zip(jobs, results)):
         fit = sn_fits.get(seed)
@@ -277,6 +312,8 @@ def design_koopman(plant, jobs, options, *, cache):
             info["probe"] = probes[j]
         if fit is not None:
             info["sn_best_epoch"] = int(fit.best_epoch[0])
+            if "restart_validation_loss" in fit.history:
+                info["sn_restart_validation_loss"] = fit.history["restart_validation_loss"].tolist()
         won = probes[j] is not None and probes[j]["won"]
         if res.best_epoch == 0 and not won and res.stop_reason != "interrupted":
             info["flag"] = "no_progress"

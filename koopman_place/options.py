@@ -122,6 +122,12 @@ class DesignOptions:
         Where the REINFORCE gradient is computed (koopman, rl): accumulated
         by the compiled rollout (default) or by a second pass in torch; the
         same gradient to rounding (see :class:`koopman_place.engine.TrainConfig`).
+    sn_restarts : int
+        SN fits per seed for the proposed methods' start (decision D21 of the
+        README): the first is the paper's single fit, the others start from
+        other initialisations with the same held-out sequences, and the fit
+        of least held-out loss is kept (our choice: 3; 1 is the paper's). The
+        SN baseline always uses the single fit.
     sn_kernel : {"compiled", "numpy"}
         How the SN fit computes its minibatch Adam steps (decision D20 of the
         README): one generated C call per epoch (default), or the numpy/torch
@@ -192,6 +198,7 @@ class DesignOptions:
     data_integrator: str = "fast"
     score: str = "compiled"
     sn_kernel: str = "compiled"
+    sn_restarts: int = 3
     progress: object = None
     callback: object = None
 
@@ -204,7 +211,7 @@ class DesignOptions:
                               ("n_validation", 1), ("eval_every", 1), ("patience", 0),
                               ("n_sequences", 2), ("pretrain_epochs", 1),
                               ("pretrain_patience", 1), ("sn_batch_size", 1), ("hidden", 1),
-                              ("horizon", 1), ("probe_epochs", 0),
+                              ("horizon", 1), ("probe_epochs", 0), ("sn_restarts", 1),
                               ("init_selection_runs", 1)):
             setattr(self, name, _check_int(getattr(self, name), name, minimum))
         if self.T <= self.delay:

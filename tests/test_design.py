@@ -122,7 +122,7 @@ def test_koopman_is_initialised_from_the_sn_fit_of_its_seed():
     fits = {}
     (sn,) = design_many(plant, [(POLES, 3)], "sn", sn_fits=fits, **TINY)
     (ours,) = design_many(plant, [(POLES, 3)], "koopman", sn_fits=fits,
-                          **dict(TINY, max_epochs=0, init="sn"))
+                          **dict(TINY, max_epochs=0, init="sn", sn_restarts=1))
     assert list(fits) == [3]
     np.testing.assert_array_equal(sn.A, ours.A)
     y = np.random.default_rng(0).standard_normal((5, 2))

@@ -170,3 +170,47 @@ def test_a_stalled_design_restarts_from_another_model():
     assert tried[1] == next(n for n in ranking if start_family(n) != start_family(ranking[0]))
     # The restart never moved either, so the first start stands and the design is flagged.
     assert c.info["init"] == tried[0] and c.info.get("flag") == "no_progress"
+
+
+def test_sn_restarts_keep_the_fit_of_least_held_out_loss():
+    # D21: restart 0 is the single fit; the others share its held-out sequences.
+    from koopman_place.identification import AutoencoderConfig, fit_koopman_autoencoder, identify_sn
+    from koopman_place.koopman import sn_cache_key, sn_fits_for
+    plant = systems.vanderpol()
+    opts = DesignOptions(**TINY)
+    jobs = [(POLES, 4), (POLES, 5)]
+    cache = {}
+    best = sn_fits_for(plant, jobs, opts, cache, restarts=3)
+    assert set(cache) == {"sn_fits", sn_cache_key(3)} and set(best) == {4, 5}
+    single = identify_sn(plant, [4], 2, opts)
+    np.testing.assert_array_equal(cache["sn_fits"][4].A.numpy(), single.A.numpy())
+    # Each restart by hand: same data, same split seed, initialisation seed 4 + k * 100003.
+    from koopman_place.identification import identification_data
+    Y, U = identification_data(plant, [4], opts.n_sequences, opts.T)
+    cfg = opts.autoencoder_config(2)
+    losses = [fit_koopman_autoencoder(Y[0], U[0], [4 + k * 100_003], cfg, split_seeds=[4]).validation_loss[0]
+              for k in range(3)]
+    np.testing.assert_allclose(best[4].history["restart_validation_loss"], losses, rtol=1e-12)
+    assert best[4].validation_loss[0] == min(losses)
+    # A seed whose single fit exists (the SN baseline ran first) only fits the others.
+    cache2 = {"sn_fits": {4: cache["sn_fits"][4]}}
+    again = sn_fits_for(plant, [(POLES, 4)], opts, cache2, restarts=3)
+    np.testing.assert_array_equal(again[4].A.numpy(), best[4].A.numpy())
+    assert AutoencoderConfig().kernel == "compiled"
+
+
+def test_sn_restarts_one_is_the_single_fit_and_is_checked():
+    from koopman_place.identification import identify_sn
+    plant = systems.vanderpol()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        c1 = design_pole_placement(plant, POLES, seed=2, sn_restarts=1, init="sn", **TINY)
+        c3 = design_pole_placement(plant, POLES, seed=2, init="sn", **TINY)
+    assert "sn_restart_validation_loss" not in c1.info
+    losses = c3.info["sn_restart_validation_loss"]
+    single = identify_sn(plant, [2], 2, DesignOptions(**TINY)).validation_loss[0]
+    assert len(losses) == 3 and losses[0] == single
+    with pytest.raises(ValueError, match="sn_restarts"):
+        DesignOptions(sn_restarts=0)
+    with pytest.raises(TypeError, match="sn_restarts"):
+        DesignOptions(sn_restarts=2.5)
