@@ -340,7 +340,8 @@ def _pathwise_config(options):
                           patience=options.pathwise_patience, n_validation=options.n_validation,
                           matching=options.matching, backtrack=options.pathwise_backtrack,
                           lr_decay=options.pathwise_lr_decay,
-                          lr_schedule=options.pathwise_lr_schedule)
+                          lr_schedule=options.pathwise_lr_schedule,
+                          clamp_gradient=options.pathwise_clamp_gradient)
 
 
 def _result_info(res, seed, wall, n_jobs):

@@ -112,6 +112,10 @@ class DesignOptions:
     pathwise_lr_schedule : {"constant", "cosine"}
         ``method="pathwise"``: learning-rate schedule over `pathwise_steps`
         (default "constant"; D18).
+    pathwise_clamp_gradient : {"exact", "straight-through"}
+        ``method="pathwise"``: derivative of the plant's state clamp in the
+        adjoint, that of the clamp (default) or the identity (a surrogate
+        gradient; decision D19 of the README). The forward runs are the same.
     operating_point : None, str or (array_like, array_like)
         Linearisation design only: ``(x_e, u_e)``, a rule (``"auto"``,
         ``"origin"``, ``"natural"``), or None for decision D9 of the README.
@@ -183,6 +187,7 @@ class DesignOptions:
     pathwise_backtrack: object = None
     pathwise_lr_decay: float = 0.5
     pathwise_lr_schedule: str = "constant"
+    pathwise_clamp_gradient: str = "exact"
     operating_point: object = None
     data_integrator: str = "fast"
     score: str = "compiled"
@@ -281,6 +286,9 @@ class DesignOptions:
         if self.pathwise_lr_schedule not in ("constant", "cosine"):
             raise ValueError(f"pathwise_lr_schedule must be 'constant' or 'cosine', "
                              f"got {self.pathwise_lr_schedule!r}")
+        if self.pathwise_clamp_gradient not in ("exact", "straight-through"):
+            raise ValueError(f"pathwise_clamp_gradient must be 'exact' or 'straight-through', "
+                             f"got {self.pathwise_clamp_gradient!r}")
         if self.data_integrator not in ("fast", "cvodes"):
             raise ValueError(f"data_integrator must be 'fast' or 'cvodes', "
                              f"got {self.data_integrator!r}")

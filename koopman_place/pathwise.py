@@ -14,7 +14,11 @@ gradient reaches ``psi``, ``A`` and ``B`` through the Ackermann fold of
 :meth:`~koopman_place.policies.KoopmanPolicy.layers`.
 
 Derivatives of the clipping (``fmin``/``fmax``) are those of a clamp; the
-ReLU's derivative at 0 is 0, as in torch.
+ReLU's derivative at 0 is 0, as in torch. With
+``clamp_gradient="straight-through"`` the adjoint treats the state clamp
+after each step as the identity (the forward pass is unchanged): a run
+held at a state bound then still carries the derivative of the step that
+pushed it there.
 """
 
 import ctypes
@@ -30,11 +34,15 @@ from .simulator import DRIVER_MEMORY, fast_simulator
 
 __all__ = [
     "AdjointSimulator",
+    "CLAMP_GRADIENTS",
     "ClosedLoopFunction",
     "adjoint_simulator",
     "closed_loop_torch",
     "flatten_layers_torch",
 ]
+
+#: Derivatives of the state clamp the adjoint can use (see :class:`AdjointSimulator`).
+CLAMP_GRADIENTS = ("exact", "straight-through")
 
 _DRIVER = r"""
 #include <stdlib.h>
@@ -197,6 +205,10 @@ class AdjointSimulator:
         Widths ``(D, hidden..., J)`` of the ReLU policy in the loop.
     substeps : int, optional
         RK4 steps per sample time; ``plant.rk4_substeps`` by default.
+    clamp_gradient : {"exact", "straight-through"}
+        Derivative of the state clamp after each step in the backward pass:
+        that of the clamp (default; zero across a saturated state) or the
+        identity, a surrogate gradient. The forward pass is the same.
     lanes : int, optional
         Runs the compiled adjoint advances together
         (:data:`koopman_place.simulator.LANES` by default; 1: one at a time).
@@ -226,7 +238,11 @@ class AdjointSimulator:
     ((1, 17), (1, 2))
     """
 
-    def __init__(self, plant, layer_sizes, substeps=None, lanes=None):
+    def __init__(self, plant, layer_sizes, substeps=None, lanes=None, clamp_gradient="exact"):
+        if clamp_gradient not in CLAMP_GRADIENTS:
+            raise ValueError(f"clamp_gradient must be one of {CLAMP_GRADIENTS}, "
+                             f"got {clamp_gradient!r}")
+        self.clamp_gradient = clamp_gradient
         self.fast = fast_simulator(plant, layer_sizes, substeps)
         self.plant = plant
         self.layer_sizes = self.fast.layer_sizes
@@ -241,7 +257,8 @@ class AdjointSimulator:
         bu = ca.SX.sym("bu", J)
         y = plant.output_function()(x) + ey
         u = mlp_casadi(theta, self.layer_sizes, y, relu=_relu_if_else)
-        x_next = plant.rk4_expression(x, u, self.substeps)
+        x_next = plant.rk4_expression(x, u, self.substeps,
+                                      clip_states=clamp_gradient == "exact")
         out = ca.dot(bx, x_next) + ca.dot(by, y) + ca.dot(bu, u)
         g = ca.gradient(out, ca.vertcat(x, theta))
         cl_vjp = ca.Function("cl_vjp", [x, ey, theta, bx, by, bu], [g[:n], g[n:]])
@@ -266,7 +283,8 @@ class AdjointSimulator:
 
     def __repr__(self):
         return (f"AdjointSimulator(plant={self.plant.name!r}, layer_sizes={self.layer_sizes}, "
-                f"substeps={self.substeps}, backend={self.backend!r})")
+                f"substeps={self.substeps}, clamp_gradient={self.clamp_gradient!r}, "
+                f"backend={self.backend!r})")
 
     def forward(self, x0, theta, T, policy_index=None, ey=None):
         """Closed-loop runs ``Y (N, T, D)``, ``U (N, T-1, J)``, ``X (N, T, n)``; see FastSimulator."""
@@ -354,12 +372,13 @@ class AdjointSimulator:
 _CACHE = weakref.WeakKeyDictionary()
 
 
-def adjoint_simulator(plant, layer_sizes, substeps=None):
-    """A cached :class:`AdjointSimulator` for `plant` (one per layer layout and substep count)."""
+def adjoint_simulator(plant, layer_sizes, substeps=None, clamp_gradient="exact"):
+    """A cached :class:`AdjointSimulator` for `plant` (one per layer layout, substeps and clamp gradient)."""
     per_plant = _CACHE.setdefault(plant, {})
-    key = (tuple(int(s) for s in layer_sizes), substeps)
+    key = (tuple(int(s) for s in layer_sizes), substeps, clamp_gradient)
     if key not in per_plant:
-        per_plant[key] = AdjointSimulator(plant, layer_sizes, substeps)
+        per_plant[key] = AdjointSimulator(plant, layer_sizes, substeps,
+                                          clamp_gradient=clamp_gradient)
     return per_plant[key]
 
 
@@ -393,7 +412,8 @@ class ClosedLoopFunction(torch.autograd.Function):
         return torch.from_numpy(gtheta).to(dtype=dtype, device=device), None, None, None, None, None
 
 
-def closed_loop_torch(plant, theta, x0, T, policy_index=None, ey=None, layer_sizes=None):
+def closed_loop_torch(plant, theta, x0, T, policy_index=None, ey=None, layer_sizes=None,
+                      clamp_gradient="exact"):
     """Differentiable closed-loop runs of flattened MLP policies.
 
     Parameters
@@ -407,6 +427,8 @@ def closed_loop_torch(plant, theta, x0, T, policy_index=None, ey=None, layer_siz
     ey : numpy.ndarray, shape (N, T, D), optional
     layer_sizes : sequence of int
         Widths ``(D, ..., J)`` of the policy.
+    clamp_gradient : {"exact", "straight-through"}
+        See :class:`AdjointSimulator`.
 
     Returns
     -------
@@ -428,7 +450,7 @@ def closed_loop_torch(plant, theta, x0, T, policy_index=None, ey=None, layer_siz
     """
     if layer_sizes is None:
         raise TypeError("layer_sizes is required, e.g. policy.layer_sizes")
-    sim = adjoint_simulator(plant, layer_sizes)
+    sim = adjoint_simulator(plant, layer_sizes, clamp_gradient=clamp_gradient)
     x0 = np.ascontiguousarray(x0, dtype=np.float64)
     N = x0.shape[0]
     pidx = (np.zeros(N, dtype=np.int64) if policy_index is None

@@ -22,7 +22,7 @@ from ._validation import check_pole_batch
 from .dmd_loss import eigenvalue_loss
 from .engine import TrainResult, _draw, _errors, run_rngs
 from .optim import BatchedAdam, select_policies
-from .pathwise import adjoint_simulator, closed_loop_torch, flatten_layers_torch
+from .pathwise import CLAMP_GRADIENTS, adjoint_simulator, closed_loop_torch, flatten_layers_torch
 
 __all__ = ["PathwiseConfig", "koopman_policy_from_sl", "train_pathwise"]
 
@@ -62,6 +62,10 @@ class PathwiseConfig:
     lr_schedule : {"constant", "cosine"}
         "cosine" multiplies every learning rate by ``(1 + cos(pi s / max_steps)) / 2``
         at step ``s`` (from 1 at the start to 0 at `max_steps`).
+    clamp_gradient : {"exact", "straight-through"}
+        Derivative of the plant's state clamp in the adjoint (see
+        :class:`koopman_place.pathwise.AdjointSimulator`); the validation
+        and the forward runs do not depend on it.
     """
 
     max_steps: int = 200
@@ -77,6 +81,7 @@ class PathwiseConfig:
     backtrack: object = None
     lr_decay: float = 0.5
     lr_schedule: str = "constant"
+    clamp_gradient: str = "exact"
 
     def __post_init__(self):
         for name in ("max_steps", "batch_size", "T", "delay", "eval_every", "patience",
@@ -103,6 +108,9 @@ class PathwiseConfig:
             raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
         if not (0 < self.lr_decay <= 1):
             raise ValueError(f"lr_decay must lie in (0, 1], got {self.lr_decay}")
+        if self.clamp_gradient not in CLAMP_GRADIENTS:
+            raise ValueError(f"clamp_gradient must be one of {CLAMP_GRADIENTS}, "
+                             f"got {self.clamp_gradient!r}")
 
 
 def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
@@ -230,7 +238,8 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
             opt.zero_grad()
             finite = torch.ones(Pa, dtype=torch.bool)
             try:
-                Y, _ = closed_loop_torch(plant, theta, x0, T, pidx, ey, layer_sizes=sizes)
+                Y, _ = closed_loop_torch(plant, theta, x0, T, pidx, ey, layer_sizes=sizes,
+                                         clamp_gradient=config.clamp_gradient)
                 Yf = Y.view(Pa, B, T, -1)
                 finite_y = torch.isfinite(Yf).flatten(1).all(1)
                 # Runs of a policy whose rollout diverged are replaced so the loss stays defined.

@@ -279,8 +279,12 @@ class ControlSystem(LinearizationMixin):
         x_next = self.rk4_expression(x, u, substeps)
         return ca.Function("rk4_step", [x, u], [x_next], ["x", "u"], ["x_next"])
 
-    def rk4_expression(self, x, u, substeps=None):
-        """Symbolic RK4 step with input and state clipping; see :meth:`rk4_function`."""
+    def rk4_expression(self, x, u, substeps=None, clip_states=True):
+        """Symbolic RK4 step with input and state clipping; see :meth:`rk4_function`.
+
+        ``clip_states=False`` leaves out the state clipping (the step before
+        the bound is applied), e.g. for a surrogate derivative of the step.
+        """
         if substeps is None:
             substeps = self.rk4_substeps
         if not isinstance(substeps, numbers.Integral) or substeps < 1:
@@ -294,6 +298,8 @@ class ControlSystem(LinearizationMixin):
             k3 = f(x + h / 2 * k2, u)
             k4 = f(x + h * k3, u)
             x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        if not clip_states:
+            return x
         return self._clip_symbolic(x, *self.state_bounds, keep_nonfinite=True)
 
     @staticmethod

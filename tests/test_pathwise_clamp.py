@@ -1,0 +1,118 @@
+"""The straight-through derivative of the state clamp in the pathwise adjoint."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import systems
+from koopman_place import DesignOptions
+from koopman_place.koopman import _pathwise_config
+from koopman_place.nn import flatten_layers, mlp_init
+from koopman_place.pathwise import AdjointSimulator, adjoint_simulator
+from koopman_place.pathwise_train import PathwiseConfig, koopman_policy_from_sl, train_pathwise
+
+
+def _runs(plant, gain, seed=0, T=60, N=4, P=2):
+    sizes = (plant.n_outputs, 6, plant.n_inputs)
+    theta = gain * flatten_layers(mlp_init(sizes, seeds=list(range(seed, seed + P))))
+    rng = np.random.default_rng(seed)
+    x0 = plant.sample_initial_states(N, rng)
+    ey = plant.measurement_noise(rng, N, T)
+    pidx = np.arange(N) % P
+    wY = rng.standard_normal((N, T, plant.n_outputs))
+    return sizes, theta, x0, ey, pidx, wY, rng
+
+
+def _saturated(plant, X):
+    lo, hi = plant.state_bounds
+    return bool(((X <= lo) | (X >= hi)).any())
+
+
+@pytest.mark.parametrize("name", ["vanderpol", "duffing", "rossler"])
+def test_straight_through_is_the_exact_gradient_when_no_state_saturates(name):
+    plant = systems.get_system(name)
+    sizes, theta, x0, ey, pidx, wY, rng = _runs(plant, gain=1.0)
+    exact = AdjointSimulator(plant, sizes)
+    st = AdjointSimulator(plant, sizes, clamp_gradient="straight-through")
+    T = wY.shape[1]
+    Y, U, X = exact.forward(x0, theta, T, pidx, ey)
+    assert not _saturated(plant, X)
+    np.testing.assert_array_equal(st.forward(x0, theta, T, pidx, ey)[0], Y)
+    g1, x1 = exact.backward(X, theta, wY, None, pidx, ey)
+    g2, x2 = st.backward(X, theta, wY, None, pidx, ey)
+    np.testing.assert_allclose(g2, g1, rtol=1e-12, atol=1e-12 * np.abs(g1).max())
+    np.testing.assert_allclose(x2, x1, rtol=1e-12, atol=1e-12 * np.abs(x1).max())
+    # ... and both are the central difference of the forward pass.
+    h = 1e-6
+    L = lambda th: (wY * exact.forward(x0, th, T, pidx, ey)[0]).sum()
+    v = rng.standard_normal(theta.shape)
+    fd = (L(theta + h * v) - L(theta - h * v)) / (2 * h)
+    assert abs(fd - (g2 * v).sum()) <= 1e-6 * abs(fd)
+
+
+def _scalar_plant(bounded):
+    # An unstable scalar plant with a tight state bound: the runs reach it and stay there.
+    x = ca.SX.sym("x", 1)
+    u = ca.SX.sym("u", 1)
+    return systems.ControlSystem(x, u, 0.5 * x + u, state_bounds=(-1, 1) if bounded else None,
+                                 input_bounds=(-5, 5), initial_state=(0.5, 0.9), dt=0.1,
+                                 noise_std=1e-3, name="scalar", rk4_substeps=2)
+
+
+def test_straight_through_on_a_saturated_run_is_the_unbounded_plants_adjoint():
+    plant = _scalar_plant(bounded=True)
+    sizes = (1, 4, 1)
+    theta = 0.01 * flatten_layers(mlp_init(sizes, seeds=[0]))
+    x0 = np.array([[0.8]])
+    T = 50
+    exact = AdjointSimulator(plant, sizes)
+    st = AdjointSimulator(plant, sizes, clamp_gradient="straight-through")
+    Y, U, X = exact.forward(x0, theta, T)
+    assert (X[0, -10:, 0] == 1.0).all()
+    gY = np.zeros_like(Y)
+    gY[0, -1] = 1.0
+    g_exact, _ = exact.backward(X, theta, gY)
+    g_st, _ = st.backward(X, theta, gY)
+    # Held at the bound, the last output does not move with theta: the clamp's gradient is 0.
+    assert np.abs(g_exact).max() == 0.0
+    assert np.abs(g_st).max() > 0.0
+    # The surrogate is the adjoint of the same step without a bound, taken at the saved states.
+    free = AdjointSimulator(_scalar_plant(bounded=False), sizes)
+    g_free, x_free = free.backward(X, theta, gY)
+    np.testing.assert_allclose(g_st, g_free, rtol=1e-12, atol=1e-15)
+    # Unsaturated, the surrogate is the exact gradient (central differences of the bounded loop).
+    gY = np.zeros_like(Y)
+    gY[0, 3] = 1.0
+    assert (X[0, :5, 0] < 1.0).all()
+    g_st, _ = st.backward(X, theta, gY)
+    h = 1e-6
+    v = np.random.default_rng(0).standard_normal(theta.shape)
+    L = lambda th: exact.forward(x0, th, T)[0][0, 3, 0]
+    fd = (L(theta + h * v) - L(theta - h * v)) / (2 * h)
+    assert abs(fd - (g_st * v).sum()) <= 1e-6 * abs(fd)
+
+
+def test_clamp_gradient_option_is_checked_and_reaches_the_trainer():
+    with pytest.raises(ValueError, match="pathwise_clamp_gradient"):
+        DesignOptions(pathwise_clamp_gradient="identity").validate()
+    with pytest.raises(ValueError, match="clamp_gradient"):
+        PathwiseConfig(clamp_gradient="identity")
+    with pytest.raises(ValueError, match="clamp_gradient"):
+        AdjointSimulator(systems.vanderpol(), (2, 4, 1), clamp_gradient="identity")
+    cfg = _pathwise_config(DesignOptions(pathwise_clamp_gradient="straight-through"))
+    assert cfg.clamp_gradient == "straight-through"
+    plant = systems.vanderpol()
+    assert (adjoint_simulator(plant, (2, 4, 1), clamp_gradient="straight-through")
+            is not adjoint_simulator(plant, (2, 4, 1)))
+
+
+def test_straight_through_training_is_deterministic():
+    plant = systems.vanderpol()
+    poles = np.array([1.0, 1.0])
+    cfg = PathwiseConfig(max_steps=4, T=80, batch_size=3, n_validation=4, eval_every=2,
+                         clamp_gradient="straight-through")
+    make = lambda: koopman_policy_from_sl(plant, poles, seed=0, n_sequences=20, T=100)
+    r1 = train_pathwise(plant, make(), poles, [3], cfg)[0]
+    r2 = train_pathwise(plant, make(), poles, [3], cfg)[0]
+    for k in r1.params:
+        np.testing.assert_array_equal(r1.params[k], r2.params[k])
