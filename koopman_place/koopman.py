@@ -368,20 +368,64 @@ def design_pathwise(plant, jobs, options, *, cache):
     t0 = time.perf_counter()
     extra = None if options.init == "sn" else [
         model_based_candidate(plant, target, seed, options) for target, seed in jobs]
-    policy, report, _ = initial_policy(plant, jobs, options, cache, extra=extra)
+    policy, report, candidates = initial_policy(plant, jobs, options, cache, extra=extra)
     t_init = time.perf_counter() - t0
-    results = train_pathwise(plant, policy, policy.poles, [s for _, s in jobs],
-                             _pathwise_config(options), callback=options.callback)
+    # Per job, the chosen start and the best-ranked starts of further model families (D20):
+    # all trained side by side, the lowest best validation error kept.
+    starts = [[(j, report[j]["chosen"], None)] for j in range(len(jobs))]
+    if options.pathwise_starts > 1 and candidates and "G" not in policy.params:
+        for j in range(len(jobs)):
+            families = {start_family(report[j]["chosen"])}
+            for name in report[j]["ranking"]:
+                if len(starts[j]) >= options.pathwise_starts:
+                    break
+                if start_family(name) not in families:
+                    families.add(start_family(name))
+                    starts[j].append((j, name, candidates[j][name]))
+    extra_starts = [s for per_job in starts for s in per_job[1:]]
+    batch = policy
+    if extra_starts:
+        psi, A, B = _stack([c for _, _, c in extra_starts])
+        more = KoopmanPolicy(psi, A, B, np.stack([jobs[j][0] for j, _, _ in extra_starts]),
+                             max_cond=options.max_cond)
+        batch = _concat(policy, more)
+    seeds = [s for _, s in jobs] + [jobs[j][1] for j, _, _ in extra_starts]
+    all_results = train_pathwise(plant, batch, batch.poles, seeds, _pathwise_config(options),
+                                 callback=options.callback)
+    # member[j]: the index in `batch` of job j's kept policy.
+    member = list(range(len(jobs)))
+    for i, (j, name, _) in enumerate(extra_starts):
+        k = len(jobs) + i
+        if all_results[k].best_validation_error < all_results[member[j]].best_validation_error:
+            member[j] = k
     wall = time.perf_counter() - t0
     out = []
-    for j, ((target, seed), res) in enumerate(zip(jobs, results)):
+    for j, (target, seed) in enumerate(jobs):
+        m = member[j]
+        res = all_results[m]
         info = _result_info(res, seed, wall, len(jobs))
-        info.update(init=report[j]["chosen"], init_validation=report[j]["validation"],
+        chosen = report[j]["chosen"] if m == j else extra_starts[m - len(jobs)][1]
+        info.update(init=chosen, init_validation=report[j]["validation"],
                     gradient="pathwise", init_wall_time=t_init)
+        if len(starts[j]) > 1:
+            idx = [j] + [len(jobs) + i for i, st in enumerate(extra_starts) if st[0] == j]
+            info["pathwise_starts"] = {starts[j][q][1]: float(all_results[k].best_validation_error)
+                                       for q, k in enumerate(idx)}
         out.append(PolePlacementController(
-            plant, "pathwise", target, policy.select(j), model=model_from_policy(policy, j),
+            plant, "pathwise", target, batch.select(m), model=model_from_policy(batch, m),
             history=res.history, info=info, options=options))
     return out
+
+
+def _concat(a, b):
+    """One :class:`KoopmanPolicy` batch of the policies of `a` followed by those of `b`."""
+    from .policies import policy_from_state
+    sa, sb = a.state_dict(), b.state_dict()
+    if set(sa["params"]) != set(sb["params"]):
+        raise ValueError("the two policy batches must have the same parameters")
+    sa["params"] = {k: np.concatenate([v, sb["params"][k]]) for k, v in sa["params"].items()}
+    sa["poles"] = np.concatenate([sa["poles"], sb["poles"]])
+    return policy_from_state(sa)
 
 
 PATHWISE = register_method(MethodSpec(

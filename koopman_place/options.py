@@ -112,10 +112,15 @@ class DesignOptions:
     pathwise_lr_schedule : {"constant", "cosine"}
         ``method="pathwise"``: learning-rate schedule over `pathwise_steps`
         (default "constant"; D18).
-    pathwise_clamp_gradient : {"exact", "straight-through"}
+    pathwise_clamp_gradient : {"exact", "straight-through", "straight-through-all"}
         ``method="pathwise"``: derivative of the plant's state clamp in the
         adjoint, that of the clamp (default) or the identity (a surrogate
-        gradient; decision D19 of the README). The forward runs are the same.
+        gradient; decision D20 of the README); "straight-through-all" also
+        passes the gradient through the input clip. The forward runs are the same.
+    pathwise_starts : int
+        ``method="pathwise"``: starts trained per job, the chosen start and
+        the best-ranked starts of further model families (D16), the lowest
+        best validation error kept (default 1; decision D20 of the README).
     operating_point : None, str or (array_like, array_like)
         Linearisation design only: ``(x_e, u_e)``, a rule (``"auto"``,
         ``"origin"``, ``"natural"``), or None for decision D9 of the README.
@@ -188,6 +193,7 @@ class DesignOptions:
     pathwise_lr_decay: float = 0.5
     pathwise_lr_schedule: str = "constant"
     pathwise_clamp_gradient: str = "exact"
+    pathwise_starts: int = 1
     operating_point: object = None
     data_integrator: str = "fast"
     score: str = "compiled"
@@ -286,8 +292,10 @@ class DesignOptions:
         if self.pathwise_lr_schedule not in ("constant", "cosine"):
             raise ValueError(f"pathwise_lr_schedule must be 'constant' or 'cosine', "
                              f"got {self.pathwise_lr_schedule!r}")
-        if self.pathwise_clamp_gradient not in ("exact", "straight-through"):
-            raise ValueError(f"pathwise_clamp_gradient must be 'exact' or 'straight-through', "
+        self.pathwise_starts = _check_int(self.pathwise_starts, "pathwise_starts", 1)
+        if self.pathwise_clamp_gradient not in ("exact", "straight-through", "straight-through-all"):
+            raise ValueError(f"pathwise_clamp_gradient must be 'exact', 'straight-through' or "
+                             f"'straight-through-all', "
                              f"got {self.pathwise_clamp_gradient!r}")
         if self.data_integrator not in ("fast", "cvodes"):
             raise ValueError(f"data_integrator must be 'fast' or 'cvodes', "

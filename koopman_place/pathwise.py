@@ -42,7 +42,7 @@ __all__ = [
 ]
 
 #: Derivatives of the state clamp the adjoint can use (see :class:`AdjointSimulator`).
-CLAMP_GRADIENTS = ("exact", "straight-through")
+CLAMP_GRADIENTS = ("exact", "straight-through", "straight-through-all")
 
 _DRIVER = r"""
 #include <stdlib.h>
@@ -205,10 +205,12 @@ class AdjointSimulator:
         Widths ``(D, hidden..., J)`` of the ReLU policy in the loop.
     substeps : int, optional
         RK4 steps per sample time; ``plant.rk4_substeps`` by default.
-    clamp_gradient : {"exact", "straight-through"}
+    clamp_gradient : {"exact", "straight-through", "straight-through-all"}
         Derivative of the state clamp after each step in the backward pass:
         that of the clamp (default; zero across a saturated state) or the
-        identity, a surrogate gradient. The forward pass is the same.
+        identity, a surrogate gradient; "straight-through-all" treats the
+        input clip as the identity as well (the step's derivative is taken
+        at the clipped input). The forward pass is the same.
     lanes : int, optional
         Runs the compiled adjoint advances together
         (:data:`koopman_place.simulator.LANES` by default; 1: one at a time).
@@ -257,10 +259,25 @@ class AdjointSimulator:
         bu = ca.SX.sym("bu", J)
         y = plant.output_function()(x) + ey
         u = mlp_casadi(theta, self.layer_sizes, y, relu=_relu_if_else)
-        x_next = plant.rk4_expression(x, u, self.substeps,
-                                      clip_states=clamp_gradient == "exact")
-        out = ca.dot(bx, x_next) + ca.dot(by, y) + ca.dot(bu, u)
-        g = ca.gradient(out, ca.vertcat(x, theta))
+        clip_states = clamp_gradient == "exact"
+        if clamp_gradient == "straight-through-all":
+            # The step's derivative is taken at the clipped input, then passed to the policy
+            # output as if the input clip were the identity.
+            uc = ca.SX.sym("uc", J)
+            w = ca.SX.sym("w", J)
+            x_next = plant.rk4_expression(x, uc, self.substeps, clip_states=False,
+                                          clip_inputs=False)
+            gx_step, g_uc = ca.vertsplit(ca.gradient(ca.dot(bx, x_next), ca.vertcat(x, uc)),
+                                         [0, n, n + J])
+            rest = ca.gradient(ca.dot(by, y) + ca.dot(bu + w, u), ca.vertcat(x, theta))
+            g = rest + ca.vertcat(gx_step, ca.SX.zeros(self.n_theta))
+            u_clip = plant._clip_symbolic(u, *plant.input_bounds)
+            g = ca.substitute(g, w, g_uc)
+            g = ca.substitute(g, uc, u_clip)
+        else:
+            x_next = plant.rk4_expression(x, u, self.substeps, clip_states=clip_states)
+            out = ca.dot(bx, x_next) + ca.dot(by, y) + ca.dot(bu, u)
+            g = ca.gradient(out, ca.vertcat(x, theta))
         cl_vjp = ca.Function("cl_vjp", [x, ey, theta, bx, by, bu], [g[:n], g[n:]])
         meas_vjp = ca.Function("meas_vjp", [x, ey, by], [ca.gradient(ca.dot(by, y), x)])
         self._functions = {"cl_vjp": cl_vjp, "meas_vjp": meas_vjp}

@@ -279,17 +279,18 @@ class ControlSystem(LinearizationMixin):
         x_next = self.rk4_expression(x, u, substeps)
         return ca.Function("rk4_step", [x, u], [x_next], ["x", "u"], ["x_next"])
 
-    def rk4_expression(self, x, u, substeps=None, clip_states=True):
+    def rk4_expression(self, x, u, substeps=None, clip_states=True, clip_inputs=True):
         """Symbolic RK4 step with input and state clipping; see :meth:`rk4_function`.
 
-        ``clip_states=False`` leaves out the state clipping (the step before
-        the bound is applied), e.g. for a surrogate derivative of the step.
+        ``clip_states=False`` (``clip_inputs=False``) leaves out the state
+        (input) clipping, e.g. for a surrogate derivative of the step.
         """
         if substeps is None:
             substeps = self.rk4_substeps
         if not isinstance(substeps, numbers.Integral) or substeps < 1:
             raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
-        u = self._clip_symbolic(u, *self.input_bounds)
+        if clip_inputs:
+            u = self._clip_symbolic(u, *self.input_bounds)
         f = self._rhs_fun
         h = self.dt / substeps
         for _ in range(substeps):

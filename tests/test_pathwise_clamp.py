@@ -116,3 +116,21 @@ def test_straight_through_training_is_deterministic():
     r2 = train_pathwise(plant, make(), poles, [3], cfg)[0]
     for k in r1.params:
         np.testing.assert_array_equal(r1.params[k], r2.params[k])
+
+
+def test_two_starts_keep_the_better_validation_error_and_one_start_is_the_default():
+    from koopman_place.design import design_many
+    plant = systems.vanderpol()
+    jobs = [(np.array([1.0, 1.0]), 0), (0.96 * np.exp([0.2j, -0.2j]), 1)]
+    small = dict(pathwise_steps=4, pathwise_eval_every=2, T=80, n_validation=4, batch_size=2,
+                 init="local", n_sequences=20, init_selection_runs=8)
+    one = design_many(plant, jobs, "pathwise", **small)
+    two = design_many(plant, jobs, "pathwise", pathwise_starts=2, **small)
+    for c1, c2 in zip(one, two):
+        assert "pathwise_starts" not in c1.info
+        errs = c2.info["pathwise_starts"]
+        assert len(errs) == 2 and list(errs)[0] == c1.info["init"]
+        # The first start trains as it does alone (a policy does not depend on its batch-mates).
+        assert errs[c1.info["init"]] == pytest.approx(c1.info["best_validation_error"], rel=1e-10)
+        assert c2.info["best_validation_error"] == min(errs.values())
+        assert c2.info["init"] == min(errs, key=errs.get)
