@@ -4,6 +4,7 @@ Run from the repository root::
 
     python benchmarks/bench_design.py                 # Van der Pol, 0.96 e^{+-0.2i}, seed 0
     python benchmarks/bench_design.py --method pathwise
+    python benchmarks/bench_design.py --method pathwise --options '{"pathwise_starts": 2}'
 
 It measures, in one process and one thread:
 
@@ -24,6 +25,7 @@ single epoch <= 2 ms.
 """
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -69,7 +71,10 @@ def main():
     ap.add_argument("--method", nargs="+", default=["koopman", "pathwise"])
     ap.add_argument("--reference-epochs", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--options", default="{}",
+                    help='JSON DesignOptions overrides, e.g. \'{"pathwise_starts": 2}\'')
     args = ap.parse_args()
+    overrides = json.loads(args.options)
     torch.set_num_threads(1)
     warnings.simplefilter("ignore", UserWarning)
     plant = systems.vanderpol()
@@ -92,11 +97,13 @@ def main():
     line("SN fit (identify_sn), defaults", t_sn, 3.5)
 
     for method in args.method:
-        ctrl, t = _timed(kp.design_pole_placement, plant, POLES, method=method, seed=args.seed)
+        ctrl, t = _timed(kp.design_pole_placement, plant, POLES, method=method, seed=args.seed,
+                         **overrides)
         info = ctrl.info
         n = max(int(info.get("epochs_trained") or info.get("stop_epoch") or 0), 1)
         t_init = info.get("init_wall_time")
-        line(f"design_pole_placement(method={method!r}), defaults", t, 10)
+        line(f"design_pole_placement(method={method!r}), {args.options if overrides else 'defaults'}",
+             t, 10)
         if t_init is not None:
             line("  of which: start (data, SN fit, candidates, selection)", t_init)
             line(f"  of which: training, {n} epochs ({info.get('restarts', 0)} restart(s))",

@@ -28,15 +28,17 @@ def _saturated(plant, X):
     return bool(((X <= lo) | (X >= hi)).any())
 
 
+@pytest.mark.parametrize("mode", ["straight-through", "straight-through-all"])
 @pytest.mark.parametrize("name", ["vanderpol", "duffing", "rossler"])
-def test_straight_through_is_the_exact_gradient_when_no_state_saturates(name):
+def test_straight_through_is_the_exact_gradient_when_no_state_saturates(name, mode):
     plant = systems.get_system(name)
     sizes, theta, x0, ey, pidx, wY, rng = _runs(plant, gain=1.0)
     exact = AdjointSimulator(plant, sizes)
-    st = AdjointSimulator(plant, sizes, clamp_gradient="straight-through")
+    st = AdjointSimulator(plant, sizes, clamp_gradient=mode)
     T = wY.shape[1]
     Y, U, X = exact.forward(x0, theta, T, pidx, ey)
     assert not _saturated(plant, X)
+    assert (np.abs(U) < plant.input_bounds[1]).all()
     np.testing.assert_array_equal(st.forward(x0, theta, T, pidx, ey)[0], Y)
     g1, x1 = exact.backward(X, theta, wY, None, pidx, ey)
     g2, x2 = st.backward(X, theta, wY, None, pidx, ey)
@@ -50,12 +52,13 @@ def test_straight_through_is_the_exact_gradient_when_no_state_saturates(name):
     assert abs(fd - (g2 * v).sum()) <= 1e-6 * abs(fd)
 
 
-def _scalar_plant(bounded):
+def _scalar_plant(bounded, input_bound=5):
     # An unstable scalar plant with a tight state bound: the runs reach it and stay there.
     x = ca.SX.sym("x", 1)
     u = ca.SX.sym("u", 1)
     return systems.ControlSystem(x, u, 0.5 * x + u, state_bounds=(-1, 1) if bounded else None,
-                                 input_bounds=(-5, 5), initial_state=(0.5, 0.9), dt=0.1,
+                                 input_bounds=(-input_bound, input_bound) if bounded else None,
+                                 initial_state=(0.5, 0.9), dt=0.1,
                                  noise_std=1e-3, name="scalar", rk4_substeps=2)
 
 
@@ -134,3 +137,25 @@ def test_two_starts_keep_the_better_validation_error_and_one_start_is_the_defaul
         assert errs[c1.info["init"]] == pytest.approx(c1.info["best_validation_error"], rel=1e-10)
         assert c2.info["best_validation_error"] == min(errs.values())
         assert c2.info["init"] == min(errs, key=errs.get)
+
+
+def test_straight_through_all_passes_the_gradient_through_a_saturated_input():
+    # Linear plant: the step's Jacobians do not depend on the point, so the surrogate is the
+    # adjoint of the plant without any bound at the saved states.
+    plant = _scalar_plant(bounded=True, input_bound=0.05)
+    sizes = (1, 4, 1)
+    theta = 3.0 * flatten_layers(mlp_init(sizes, seeds=[2]))
+    x0 = np.array([[0.6], [0.7]])
+    T = 40
+    sim = AdjointSimulator(plant, sizes, clamp_gradient="straight-through-all")
+    Y, U, X = sim.forward(x0, theta, T)
+    assert (np.abs(U) > 0.05).mean() > 0.5
+    gY = np.random.default_rng(1).standard_normal(Y.shape)
+    g, gx = sim.backward(X, theta, gY)
+    free = AdjointSimulator(_scalar_plant(bounded=False), sizes)
+    g_free, gx_free = free.backward(X, theta, gY)
+    np.testing.assert_allclose(g, g_free, rtol=1e-12, atol=1e-12 * np.abs(g_free).max())
+    np.testing.assert_allclose(gx, gx_free, rtol=1e-12, atol=1e-12 * np.abs(gx_free).max())
+    g_state_only, _ = AdjointSimulator(plant, sizes, clamp_gradient="straight-through").backward(
+        X, theta, gY)
+    assert np.abs(g_state_only - g).max() > 1e-3 * np.abs(g).max()
