@@ -43,7 +43,13 @@ def main():
     ap.add_argument("--systems", nargs="+", default=list(ROWS))
     ap.add_argument("--options", default="{}", help="JSON DesignOptions overrides")
     ap.add_argument("--fits", default=None, help="folder for the cached SN fits")
+    ap.add_argument("--other-rows", action="store_true",
+                    help="the paper's other Table-1 rows of these systems instead of ROWS")
     args = ap.parse_args()
+    rows_of = ROWS
+    if args.other_rows:
+        from koopman_place.experiments.profiles import TARGETS
+        rows_of = {name: [t for t in TARGETS if t not in ROWS[name]] for name in ROWS}
     torch.set_num_threads(1)
     options = json.loads(args.options)
     records = json.load(open(args.out)) if os.path.exists(args.out) else []
@@ -52,8 +58,8 @@ def main():
         fit_path = args.fits and os.path.join(args.fits, f"snfits_{name}.pkl")
         fits = pickle.load(open(fit_path, "rb")) if fit_path and os.path.exists(fit_path) else {}
         n_fits = len(fits)
-        jobs = [(target_poles(a, g), s) for a, g in ROWS[name] for s in args.seeds]
-        rows = [(a, g, s) for a, g in ROWS[name] for s in args.seeds]
+        jobs = [(target_poles(a, g), s) for a, g in rows_of[name] for s in args.seeds]
+        rows = [(a, g, s) for a, g in rows_of[name] for s in args.seeds]
         t0 = time.perf_counter()
         ctrls = design_many(plant, jobs, args.method, sn_fits=fits, **options)
         wall = time.perf_counter() - t0

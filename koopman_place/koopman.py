@@ -362,7 +362,11 @@ def design_pathwise(plant, jobs, options, *, cache):
     simulator and its CasADi adjoint
     (:func:`koopman_place.pathwise_train.train_pathwise`), keeping the best
     validation parameters. Needs the plant's equations, as the
-    linearisation design does.
+    linearisation design does. With ``options.pathwise_starts > 1`` the
+    best-ranked starts of further model families (:func:`start_family`) are
+    trained beside the chosen one on the same runs and the lowest best
+    validation error is kept (decision D20 of the README;
+    ``info["pathwise_starts"]`` holds each start's error).
     """
     from .pathwise_train import train_pathwise
     t0 = time.perf_counter()
