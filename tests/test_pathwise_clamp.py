@@ -13,13 +13,8 @@ from koopman_place.pathwise_train import PathwiseConfig, koopman_policy_from_sl,
 
 
 def _runs(plant, gain, seed=0, T=60, N=4, P=2):
-    sizes = (plant.n_outputs, 6, plant.n_inputs)
-    theta = gain * flatten_layers(mlp_init(sizes, seeds=list(range(seed, seed + P))))
-    rng = np.random.default_rng(seed)
-    x0 = plant.sample_initial_states(N, rng)
-    ey = plant.measurement_noise(rng, N, T)
-    pidx = np.arange(N) % P
-    wY = rng.standard_normal((N, T, plant.n_outputs))
+    from test_pathwise import _setup
+    sizes, theta, x0, ey, pidx, wY, _, rng = _setup(plant, T=T, N=N, P=P, gain=gain, seed=seed)
     return sizes, theta, x0, ey, pidx, wY, rng
 
 
