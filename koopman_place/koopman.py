@@ -157,6 +157,41 @@ def start_family(name):
     return name.split(" x")[0]
 
 
+def _with_further_starts(policy, jobs, report, candidates, n_starts, options):
+    """`policy` followed by, per job, the best-ranked starts of up to ``n_starts - 1`` further families.
+
+    Returns the batch and the list of ``(job, name)`` of the appended
+    starts; every appended start trains on its job's seed (the same runs), so
+    best validation errors compare. Several-input policies (with a learnt
+    ``G``) and a design without candidates get no further starts.
+    """
+    extra = []
+    if n_starts > 1 and candidates and "G" not in policy.params:
+        for j, r in enumerate(report):
+            families = {start_family(r["chosen"])}
+            for name in r["ranking"]:
+                if len(families) >= n_starts:
+                    break
+                if start_family(name) not in families:
+                    families.add(start_family(name))
+                    extra.append((j, name))
+    if not extra:
+        return policy, extra
+    psi, A, B = _stack([candidates[j][name] for j, name in extra])
+    more = KoopmanPolicy(psi, A, B, np.stack([jobs[j][0] for j, _ in extra]), max_cond=options.max_cond)
+    return _concat(policy, more), extra
+
+
+def _keep_best_start(all_results, jobs, extra):
+    """Per job, the batch index of its start of lowest best validation error (the first on ties)."""
+    member = list(range(len(jobs)))
+    for i, (j, _) in enumerate(extra):
+        k = len(jobs) + i
+        if all_results[k].best_validation_error < all_results[member[j]].best_validation_error:
+            member[j] = k
+    return member
+
+
 def _probe_other_family(plant, jobs, options, report, candidates, results, restarts,
                         epochs_trained, final, member):
     """Train the best start of another model family briefly; keep it when it beats the result.
@@ -245,14 +280,22 @@ def design_koopman(plant, jobs, options, *, cache):
     t0 = time.perf_counter()
     policy, report, candidates = initial_policy(plant, jobs, options, cache)
     t_init = time.perf_counter() - t0
-    results = _train(plant, policy, jobs, options)
-    final = policy
-    member = list(range(len(jobs)))
+    # The chosen start and the best starts of further model families, side by side (D23).
+    final, extra = _with_further_starts(policy, jobs, report, candidates, options.starts, options)
+    all_results = _train(plant, final, jobs + [jobs[j] for j, _ in extra], options)
+    member = _keep_best_start(all_results, jobs, extra)
+    results = [all_results[m] for m in member]
+    starts = [_starts_of(j, report, all_results, jobs, extra) for j in range(len(jobs))]
+    for j, m in enumerate(member):
+        if m != j:
+            report[j]["chosen"] = extra[m - len(jobs)][1]
     restarts = [0] * len(jobs)
-    epochs_trained = [r.stop_epoch for r in results]
+    epochs_trained = [all_results[j].stop_epoch + sum(all_results[len(jobs) + i].stop_epoch
+                                                      for i, (jj, _) in enumerate(extra) if jj == j)
+                      for j in range(len(jobs))]
     # A restart goes to the best-ranked start of a model not tried yet: the next in the
     # ranking is mostly the same model at another gain (D15), which stalls alike.
-    tried = [[report[j]["ranking"][0]] if candidates and report[j]["ranking"] else []
+    tried = [list(starts[j]) if candidates and report[j]["ranking"] else []
              for j in range(len(jobs))]
 
     def next_start(j):
@@ -308,6 +351,8 @@ def design_koopman(plant, jobs, options, *, cache):
                 "init_selection": report[j].get("selection", {}),
                 "restarts": restarts[j], "epochs_trained": epochs_trained[j],
                 "tried_starts": list(report[j].get("tried", []))}
+        if len(starts[j]) > 1:
+            info["starts"] = starts[j]
         if probes[j] is not None:
             info["probe"] = probes[j]
         if fit is not None:
@@ -413,32 +458,13 @@ def design_pathwise(plant, jobs, options, *, cache):
     t_init = time.perf_counter() - t0
     # Per job, the chosen start and the best-ranked starts of further model families (D22):
     # all trained side by side, the lowest best validation error kept.
-    starts = [[(j, report[j]["chosen"], None)] for j in range(len(jobs))]
-    if options.pathwise_starts > 1 and candidates and "G" not in policy.params:
-        for j in range(len(jobs)):
-            families = {start_family(report[j]["chosen"])}
-            for name in report[j]["ranking"]:
-                if len(starts[j]) >= options.pathwise_starts:
-                    break
-                if start_family(name) not in families:
-                    families.add(start_family(name))
-                    starts[j].append((j, name, candidates[j][name]))
-    extra_starts = [s for per_job in starts for s in per_job[1:]]
-    batch = policy
-    if extra_starts:
-        psi, A, B = _stack([c for _, _, c in extra_starts])
-        more = KoopmanPolicy(psi, A, B, np.stack([jobs[j][0] for j, _, _ in extra_starts]),
-                             max_cond=options.max_cond)
-        batch = _concat(policy, more)
-    seeds = [s for _, s in jobs] + [jobs[j][1] for j, _, _ in extra_starts]
+    batch, extra_starts = _with_further_starts(policy, jobs, report, candidates,
+                                               options.pathwise_starts, options)
+    seeds = [s for _, s in jobs] + [jobs[j][1] for j, _ in extra_starts]
     all_results = train_pathwise(plant, batch, batch.poles, seeds, _pathwise_config(options),
                                  callback=options.callback)
     # member[j]: the index in `batch` of job j's kept policy.
-    member = list(range(len(jobs)))
-    for i, (j, name, _) in enumerate(extra_starts):
-        k = len(jobs) + i
-        if all_results[k].best_validation_error < all_results[member[j]].best_validation_error:
-            member[j] = k
+    member = _keep_best_start(all_results, jobs, extra_starts)
     wall = time.perf_counter() - t0
     out = []
     for j, (target, seed) in enumerate(jobs):
@@ -448,13 +474,21 @@ def design_pathwise(plant, jobs, options, *, cache):
         chosen = report[j]["chosen"] if m == j else extra_starts[m - len(jobs)][1]
         info.update(init=chosen, init_validation=report[j]["validation"],
                     gradient="pathwise", init_wall_time=t_init)
-        if len(starts[j]) > 1:
-            idx = [j] + [len(jobs) + i for i, st in enumerate(extra_starts) if st[0] == j]
-            info["pathwise_starts"] = {starts[j][q][1]: float(all_results[k].best_validation_error)
-                                       for q, k in enumerate(idx)}
+        mine = _starts_of(j, report, all_results, jobs, extra_starts)
+        if len(mine) > 1:
+            info["pathwise_starts"] = mine
         out.append(PolePlacementController(
             plant, "pathwise", target, batch.select(m), model=model_from_policy(batch, m),
             history=res.history, info=info, options=options))
+    return out
+
+
+def _starts_of(j, report, all_results, jobs, extra):
+    """Job j's trained starts, by name, with their best validation errors (its first start first)."""
+    out = {report[j]["ranking"][0] if report[j]["ranking"] else report[j]["chosen"]:
+           float(all_results[j].best_validation_error)}
+    out.update({name: float(all_results[len(jobs) + i].best_validation_error)
+                for i, (jj, name) in enumerate(extra) if jj == j})
     return out
 
 

@@ -131,6 +131,12 @@ class DesignOptions:
         Where the REINFORCE gradient is computed (koopman, rl): accumulated
         by the compiled rollout (default) or by a second pass in torch; the
         same gradient to rounding (see :class:`koopman_place.engine.TrainConfig`).
+    starts : int
+        Starts trained side by side per job by the proposed REINFORCE method
+        (``method="koopman"``): the chosen start and the best-ranked starts of
+        further model families (D16), on the same runs; the lowest best
+        validation error is kept (decision D23 of the README; our choice: 2;
+        1 trains the chosen start alone).
     sn_restarts : int
         SN fits per seed for the proposed methods' start (decision D21 of the
         README): the first is the paper's single fit, the others start from
@@ -210,6 +216,7 @@ class DesignOptions:
     score: str = "compiled"
     sn_kernel: str = "compiled"
     sn_restarts: int = 3
+    starts: int = 2
     progress: object = None
     callback: object = None
 
@@ -222,7 +229,7 @@ class DesignOptions:
                               ("n_validation", 1), ("eval_every", 1), ("patience", 0),
                               ("n_sequences", 2), ("pretrain_epochs", 1),
                               ("pretrain_patience", 1), ("sn_batch_size", 1), ("hidden", 1),
-                              ("horizon", 1), ("probe_epochs", 0), ("sn_restarts", 1),
+                              ("horizon", 1), ("probe_epochs", 0), ("sn_restarts", 1), ("starts", 1),
                               ("init_selection_runs", 1)):
             setattr(self, name, _check_int(getattr(self, name), name, minimum))
         if self.T <= self.delay:

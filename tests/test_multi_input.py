@@ -289,8 +289,9 @@ _BEFORE = {
 def test_single_input_designs_are_bit_identical_to_before(method):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        # D15-D17 switched off reproduce the earlier proposed method exactly.
-        off = dict(init_gain_scales=(1.0,), probe_epochs=0, init_selection_runs=1)
+        # D15-D17, D21 and D23 switched off reproduce the earlier proposed method exactly.
+        off = dict(init_gain_scales=(1.0,), probe_epochs=0, init_selection_runs=1, sn_restarts=1,
+                   starts=1)
         ctrl = design_pole_placement(systems.vanderpol(), [0.9, 0.8], method=method, seed=0,
                                      **TINY, **(off if method == "koopman" else {}))
     F, total, err = _BEFORE[method]

@@ -79,9 +79,9 @@ def test_probe_trains_the_best_start_of_another_family():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         c = design_pole_placement(plant, POLES, method="koopman", seed=0, probe_epochs=6,
-                                  restarts=0, **TINY)
+                                  restarts=0, starts=1, **TINY)
         off = design_pole_placement(plant, POLES, method="koopman", seed=0, probe_epochs=0,
-                                    restarts=0, **TINY)
+                                    restarts=0, starts=1, **TINY)
     v, sel = c.info["init_validation"], c.info["init_selection"]
     ranking = (sorted(sel, key=lambda n: (sel[n], n))
                + [n for n in sorted(v, key=lambda n: (v[n], n)) if n not in sel])
@@ -119,7 +119,7 @@ def test_probe_that_wins_replaces_the_controller(monkeypatch):
     jobs = [(POLES, s) for s in range(6)]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        ctrls = design_many(plant, jobs, "koopman", probe_epochs=6, restarts=0, **TINY)
+        ctrls = design_many(plant, jobs, "koopman", probe_epochs=6, restarts=0, starts=1, **TINY)
     # Every probe that moved off its start wins against an infinitely bad result.
     won = [c.info["probe"]["won"] for c in ctrls]
     assert calls[:2] == [6, 6] and any(won) and calls[2:] == [sum(won)]
@@ -159,7 +159,9 @@ def test_a_stalled_design_restarts_from_another_model():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         c = design_pole_placement(plant, POLES, method="koopman", seed=0, lr=1e-300, restarts=1,
-                                  **TINY)
+                                  starts=1, **TINY)
+        two = design_pole_placement(plant, POLES, method="koopman", seed=0, lr=1e-300, restarts=1,
+                                    **TINY)
     tried = c.info["tried_starts"]
     assert c.info["restarts"] == 1 and len(tried) == 2
     assert start_family(tried[0]) != start_family(tried[1])
@@ -170,6 +172,32 @@ def test_a_stalled_design_restarts_from_another_model():
     assert tried[1] == next(n for n in ranking if start_family(n) != start_family(ranking[0]))
     # The restart never moved either, so the first start stands and the design is flagged.
     assert c.info["init"] == tried[0] and c.info.get("flag") == "no_progress"
+    # Two starts side by side (D23, the default): both stall, the restart goes to a third model.
+    tried2 = two.info["tried_starts"]
+    assert tried2[:2] == tried and two.info["restarts"] == 1 and len(tried2) == 3
+    assert len({start_family(n) for n in tried2}) == 3
+    assert list(two.info["starts"]) == tried
+    assert two.info["init"] == min(two.info["starts"], key=two.info["starts"].get)
+    assert two.info["best_validation_error"] == min(two.info["starts"].values())
+    assert two.info.get("flag") == "no_progress"
+
+
+def test_two_starts_train_as_they_would_alone_and_keep_the_better():
+    plant = systems.vanderpol()
+    jobs = [(POLES, 0), (np.array([1.0, 1.0]), 3)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        one = design_many(plant, jobs, "koopman", starts=1, restarts=0, **TINY)
+        two = design_many(plant, jobs, "koopman", restarts=0, **TINY)
+    for c1, c2 in zip(one, two):
+        errs = c2.info["starts"]
+        assert len(errs) == 2 and list(errs)[0] == c1.info["init"]
+        # The first start's training does not depend on its batch-mate.
+        assert errs[c1.info["init"]] == pytest.approx(c1.info["best_validation_error"], rel=1e-10)
+        assert c2.info["init"] == min(errs, key=errs.get)
+        assert c2.info["best_validation_error"] == min(errs.values())
+    with pytest.raises(ValueError, match="starts"):
+        DesignOptions(starts=0)
 
 
 def test_sn_restarts_keep_the_fit_of_least_held_out_loss():
