@@ -40,6 +40,7 @@ class BatchedAdam:
         self.m = np.zeros((P, n))
         self.v = np.zeros((P, n))
         self.steps = np.zeros(P)
+        self._scratch = self._update = None
 
     @torch.no_grad()
     def flat_grad(self):
@@ -61,22 +62,50 @@ class BatchedAdam:
         s = np.maximum(self.steps, 1.0)[:, None]
         bc1 = 1 - self.beta1 ** s
         bc2 = 1 - self.beta2 ** s
+        b1, b2 = self.beta1, self.beta2
         # Non-finite gradients only reach masked-out rows, which are discarded below.
         with np.errstate(invalid="ignore", over="ignore"):
-            m = self.m * self.beta1 + g * (1 - self.beta1)
-            v = self.v * self.beta2 + g * g * (1 - self.beta2)
-            update = (self.lr / bc1) * m / (np.sqrt(v) / np.sqrt(bc2) + self.eps)
-        if mask.all():
-            self.m, self.v = m, v
-        else:
-            # A masked-out policy keeps its moments and parameters exactly.
-            mk = mask[:, None]
-            self.m = np.where(mk, m, self.m)
-            self.v = np.where(mk, v, self.v)
-            update = np.where(mk, update, 0.0)
-        parts = torch.split(torch.from_numpy(update), self._sizes, dim=1)
-        torch._foreach_sub_(self.params, [u.reshape(p.shape).to(p.dtype)
-                                          for u, p in zip(parts, self.params)])
+            if mask.all():
+                # The moments are updated in place: the same operations, in the same
+                # order, as the out-of-place formula below, without its temporaries.
+                m, v, t = self.m, self.v, self._buffer(g)
+                np.multiply(m, b1, out=m)
+                np.multiply(g, 1 - b1, out=t)
+                m += t
+                np.multiply(v, b2, out=v)
+                np.multiply(g, g, out=t)
+                t *= 1 - b2
+                v += t
+                update = np.sqrt(v, out=t)
+                update /= np.sqrt(bc2)
+                update += self.eps
+                np.divide(np.multiply(self.lr / bc1, m, out=self._update), update, out=update)
+            else:
+                m = self.m * b1 + g * (1 - b1)
+                v = self.v * b2 + g * g * (1 - b2)
+                update = (self.lr / bc1) * m / (np.sqrt(v) / np.sqrt(bc2) + self.eps)
+                # A masked-out policy keeps its moments and parameters exactly.
+                mk = mask[:, None]
+                self.m = np.where(mk, m, self.m)
+                self.v = np.where(mk, v, self.v)
+                update = np.where(mk, update, 0.0)
+        k = 0
+        for p, n in zip(self.params, self._sizes):
+            if p.dtype == torch.float64 and p.is_contiguous():
+                # Elementwise float64 subtraction: numpy's is torch's, bit for bit.
+                a = p.detach().numpy().reshape(p.shape[0], n)
+                np.subtract(a, update[:, k:k + n], out=a)
+            else:
+                with torch.no_grad():
+                    p.sub_(torch.from_numpy(np.ascontiguousarray(update[:, k:k + n]))
+                           .reshape(p.shape).to(p.dtype))
+            k += n
+
+    def _buffer(self, g):
+        """Scratch arrays shaped like the moments (reused across steps)."""
+        if self._scratch is None or self._scratch.shape != g.shape:
+            self._scratch, self._update = np.empty_like(self.m), np.empty_like(self.m)
+        return self._scratch
 
     def zero_grad(self):
         for p in self.params:

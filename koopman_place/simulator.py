@@ -390,6 +390,7 @@ class FastSimulator:
         self._lib = _compiled.build_library(functions, driver)
         self.backend = "compiled" if self._lib is not None else "casadi-vm"
         self._maps = {}
+        self._score_constants = None
 
     def _score_function(self, x, ey, eu, theta, y, u_cl, x_next):
         """``(x, ey, eu, theta, S, c) -> (x_next, y, u, S_next)`` of :meth:`closed_loop_score`."""
@@ -597,14 +598,18 @@ class FastSimulator:
                                                                      ey, eu)
         J = self.plant.n_inputs
         sigma = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (J,))
-        c_arr = np.ascontiguousarray(np.concatenate([[float(gamma)], 1.0 / sigma ** 2]))
+        key = (float(gamma), sigma.tobytes())
+        if self._score_constants is None or self._score_constants[0] != key:
+            # The trainer passes the same gamma and sigma every epoch.
+            c_arr = np.ascontiguousarray(np.concatenate([[float(gamma)], 1.0 / sigma ** 2]))
+            self._score_constants = (key, c_arr, _compiled.as_c(c_arr, (J + 1,), "c"))
         S = np.empty((x0.shape[0], self.n_theta + 1))
-        c = _compiled.as_c
         bad = np.zeros(2, dtype=np.int64)
+        # X, Y, U, S and bad were made here, C-contiguous of the right shapes.
         self._check(self._lib.kp_closed_loop_score(
             *self._loop_pointers(x0, theta, T, policy_index, ey, eu, X, Y, U),
-            c(c_arr, (J + 1,), "c"), c(X, X.shape, "X"), c(Y, Y.shape, "Y"), c(U, U.shape, "U"),
-            c(S, S.shape, "S"), c(bad, (2,), "bad", np.int64)), "closed loop", bad)
+            self._score_constants[2], _ptr(X), _ptr(Y), _ptr(U), _ptr(S), _ptr(bad)),
+            "closed loop", bad)
         return Y, U, X, S
 
     def _closed_loop_vm(self, x0, theta, T, pidx, ey, eu, X, Y, U):
@@ -627,6 +632,11 @@ class FastSimulator:
 
 def _ll(v):
     return ctypes.c_longlong(int(v))
+
+
+def _ptr(array):
+    """Pointer to the data of an array known to be C-contiguous of the right dtype and shape."""
+    return ctypes.c_void_p(array.ctypes.data)
 
 
 def fast_simulator(plant, layer_sizes=None, substeps=None, score=False):
