@@ -546,11 +546,13 @@ class _TrainState:
     # ------------------------------------------------------------ an epoch
     def _active_batch(self):
         """Index arrays of the active policies, rebuilt only when the active set changes."""
-        idx = np.flatnonzero(self.active)
-        if self._batch is None or not np.array_equal(self._batch["idx"], idx):
+        key = self.active.tobytes()
+        if self._batch is None or self._batch["key"] != key:
+            idx = np.flatnonzero(self.active)
             pidx = np.repeat(idx, self.config.batch_size)
-            self._batch = {"idx": idx, "all": len(idx) == self.P, "sel": torch.from_numpy(idx),
-                           "pidx": pidx, "targets": self.targets[torch.from_numpy(pidx)]}
+            self._batch = {"key": key, "idx": idx, "all": len(idx) == self.P,
+                           "sel": torch.from_numpy(idx), "pidx": pidx,
+                           "targets": self.targets[torch.from_numpy(pidx)]}
         return self._batch
 
     def step(self):
@@ -585,15 +587,19 @@ class _TrainState:
         self.opt.zero_grad()
         backward(grads)
         flat = self.opt.flat_grad()
-        finite = torch.isfinite(loss) & torch.isfinite(flat[sel] if not batch["all"] else flat).all(1)
-        step_ok = finite & (ok if batch["all"] else ok[sel])
         if batch["all"]:
-            mask = step_ok
+            # The same tests as below, on (P,) numpy views: a fraction of the tensor ops' cost.
+            step_ok = (np.isfinite(loss.numpy()) & np.isfinite(flat.numpy()).all(1)
+                       & ok.numpy())
+            self.opt.step(step_ok, flat)
+            self.n_skipped[idx] += ~step_ok
         else:
+            finite = torch.isfinite(loss) & torch.isfinite(flat[sel]).all(1)
+            step_ok = finite & ok[sel]
             mask = torch.zeros(P, dtype=torch.bool)
             mask[sel] = step_ok
-        self.opt.step(mask, flat)
-        self.n_skipped[idx] += (~step_ok).numpy()
+            self.opt.step(mask, flat)
+            self.n_skipped[idx] += (~step_ok).numpy()
 
         self.hist_time[self.epoch - 1] = time.perf_counter() - self.t_start
         mean_r = rewards.mean(1).numpy()
