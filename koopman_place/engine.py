@@ -413,7 +413,8 @@ def _score_grads(layers, S, rewards):
     adv = rewards - rewards.mean(dim=1, keepdim=True)
     w = adv * (-1.0 / B)
     loss = (w * S[..., -1]).sum(1)
-    flat = torch.einsum("pb,pbk->pk", w, S[..., :-1])
+    # The product einsum would form ("pb,pbk->pk"), bit for bit, without its parsing.
+    flat = torch.bmm(w.unsqueeze(1), S[..., :-1]).squeeze(1)
     grads, k = [], 0
     for W, b in layers:
         nW, nb = W[0].numel(), b.shape[-1]
