@@ -10,6 +10,16 @@ from ._validation import as_positive_int
 __all__ = ["hankel_dmd_eigvals", "eigenvalue_error", "MATCHINGS"]
 
 _EPS = np.finfo(np.float64).eps
+_TINY = float(np.nextafter(0.0, 1.0))
+_TAILS = {}
+
+
+def _reversed_tail(n, k):
+    """Index tensor ``n-1, n-2, ..., n-k`` (cached)."""
+    key = (n, k)
+    if key not in _TAILS:
+        _TAILS[key] = torch.arange(n - 1, n - k - 1, -1)
+    return _TAILS[key]
 
 
 def hankel_dmd_eigvals(Y, delay=5, rank=2):
@@ -127,21 +137,25 @@ def _hankel_dmd_eigvals_unsorted(Yt, delay, rank):
     # bit-identical products.
     # DMD eigenvalues are invariant to scaling a run; scaling each run to a
     # unit maximum keeps its Gram matrix clear of underflow and overflow.
-    scale = Yt.abs().amax(dim=(-2, -1), keepdim=True)
-    Yt = Yt / torch.where(scale > 0, scale, torch.ones((), dtype=torch.float64))
+    # A zero run is divided by the least positive float instead of by 1: 0 / x
+    # is 0 either way, and a positive scale is never below it.
+    scale = Yt.abs().amax(dim=(-2, -1), keepdim=True).clamp_min_(_TINY)
+    Yt = Yt / scale
     Ht = Yt.unfold(-2, delay + 1, 1).transpose(-1, -2).reshape(
         batch + (n_cols, D * (delay + 1))).contiguous()
     # One Gram matrix of the full Hankel matrix holds both H1 H1^T (top-left
     # block) and H2 H1^T (rows shifted by one sample, D rows).
     G = Ht.mT @ Ht
     evals, evecs = torch.linalg.eigh(G[..., :rows, :rows])
-    U = evecs[..., -rank:].flip(-1)
-    s2 = evals[..., -rank:].flip(-1)
+    # The last `rank` columns in reverse (what slicing and flip give, in one copy).
+    top = _reversed_tail(rows, rank)
+    U = evecs.index_select(-1, top)
+    s2 = evals.index_select(-1, top)
     # s^2 from the Gram matrix is resolved to eps * s_1^2 only, so directions
     # below that are treated as absent; 1/0 = inf is masked away too.
     s2_inv = s2.reciprocal().masked_fill_(s2 <= max(rows, n_cols) * _EPS * s2[..., :1], 0.0)
     # Ahat = U^T H2 V S^-1 with V = H1^T U S^-1, i.e. U^T (H2 H1^T) U S^-2.
-    A_hat = (U.mT @ G[..., D:, :rows] @ U) * s2_inv[..., None, :]
+    A_hat = (U.mT @ G[..., D:, :rows] @ U) * s2_inv.unsqueeze(-2)
     return torch.linalg.eigvals(A_hat)
 
 
