@@ -264,9 +264,9 @@ def _assignment_cost(dist):
 
 def _eigenvalue_error_unchecked(target, estimated, matching="nearest"):
     """:func:`eigenvalue_error` on complex128 tensors of matching batch shape, without checks."""
-    dist = torch.abs(target[..., :, None] - estimated[..., None, :])
+    dist = torch.abs(target.unsqueeze(-1) - estimated.unsqueeze(-2))
     if matching == "nearest":
-        return dist.min(dim=-1).values.mean(dim=-1)
+        return dist.amin(dim=-1).mean(dim=-1)
     K, Kp = dist.shape[-2:]
     return _assignment_cost(dist.reshape(-1, K, Kp)).reshape(dist.shape[:-2]) / K
 

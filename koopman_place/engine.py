@@ -203,13 +203,14 @@ def run_rngs(seeds, stream):
 def _draw(plant, rngs, n_runs, T, sigma=None):
     """Initial states, measurement noise and (optionally) exploration noise for each policy's runs."""
     x0, ey, eu = [], [], []
+    n_inputs = None if sigma is None else plant.n_inputs
     # One vectorised draw per policy, each from its own generator, so a
     # policy's runs do not depend on which other policies share the batch.
     for rng in rngs:
         x0.append(plant.sample_initial_states(n_runs, rng))
         ey.append(plant.measurement_noise(rng, n_runs, T))
         if sigma is not None:
-            eu.append(sigma * rng.standard_normal((n_runs, T - 1, plant.n_inputs)))
+            eu.append(sigma * rng.standard_normal((n_runs, T - 1, n_inputs)))
     if len(rngs) == 1:
         return x0[0], ey[0], (eu[0] if sigma is not None else None)
     cat = np.concatenate

@@ -347,6 +347,8 @@ class FastSimulator:
         self.plant = plant
         self.substeps = plant.rk4_substeps if substeps is None else int(substeps)
         n, D, J = plant.n_states, plant.n_outputs, plant.n_inputs
+        # The plant's dimensions, read once: each read of them asks CasADi.
+        self._dims = (n, D, J)
         self.layer_sizes = None
         if layer_sizes is not None:
             layer_sizes = tuple(int(s) for s in layer_sizes)
@@ -535,7 +537,7 @@ class FastSimulator:
 
     def _loop_arrays(self, x0, theta, T, policy_index, ey, eu):
         """Checked, contiguous inputs of the closed loop and its empty outputs X, Y, U."""
-        p = self.plant
+        n, D, J = self._dims
         x0 = np.ascontiguousarray(x0, dtype=np.float64)
         theta = np.ascontiguousarray(theta, dtype=np.float64)
         N = x0.shape[0]
@@ -550,13 +552,12 @@ class FastSimulator:
                              f"[0, {theta.shape[0]})")
         ey = None if ey is None else np.ascontiguousarray(ey, dtype=np.float64)
         eu = None if eu is None else np.ascontiguousarray(eu, dtype=np.float64)
-        return (x0, theta, policy_index, ey, eu, np.empty((N, T, p.n_states)),
-                np.empty((N, T, p.n_outputs)), np.empty((N, T - 1, p.n_inputs)))
+        return (x0, theta, policy_index, ey, eu, np.empty((N, T, n)), np.empty((N, T, D)),
+                np.empty((N, T - 1, J)))
 
     def _loop_pointers(self, x0, theta, T, pidx, ey, eu, X, Y, U):
         """The leading arguments ``N, T, x0, ey, eu, theta, pidx`` of the compiled drivers."""
-        p = self.plant
-        n, D, J = p.n_states, p.n_outputs, p.n_inputs
+        n, D, J = self._dims
         N = x0.shape[0]
         c = _compiled.as_c
         return (_ll(N), _ll(T), c(x0, (N, n), "x0"),
@@ -596,7 +597,7 @@ class FastSimulator:
                                "and a C compiler)")
         x0, theta, policy_index, ey, eu, X, Y, U = self._loop_arrays(x0, theta, T, policy_index,
                                                                      ey, eu)
-        J = self.plant.n_inputs
+        J = self._dims[2]
         sigma = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (J,))
         key = (float(gamma), sigma.tobytes())
         if self._score_constants is None or self._score_constants[0] != key:
