@@ -273,7 +273,9 @@ def _acker2_forward(A, B, betas, max_cond):
         z1 = np.where(ok, b0 / det, 0.0)
         F0 = np.where(ok, z0 * d00 + z1 * d10, 0.0)
         F1 = np.where(ok, z0 * d01 + z1 * d11, 0.0)
-    F = np.stack([F0, F1], axis=-1)[:, None, :]
+    # np.stack's layout, filled directly (np.stack costs more than the copies).
+    F = np.empty((len(F0), 1, 2))
+    F[:, 0, 0], F[:, 0, 1] = F0, F1
     saved = (a00, a01, a10, a11, b0, b1, beta1, c01, c11, det, d00, d01, d10, d11, z0, z1, ok)
     return F, cond, saved
 
@@ -302,8 +304,10 @@ def _acker2_backward(saved, gF):
     ga01 = gc01 * b1 + gd00 * a10 + gd01 * trace + gd11 * a10
     ga10 = gc11 * b0 + gd00 * a01 + gd10 * trace + gd11 * a01
     ga11 = gc11 * b1 + gd01 * a01 + gd10 * a10 + gd11 * (2 * a11 + beta1)
-    gA = np.stack([ga00, ga01, ga10, ga11], axis=-1).reshape(-1, 2, 2)
-    gB = np.stack([gb0, gb1], axis=-1)[:, :, None]
+    gA = np.empty((len(ga00), 2, 2))
+    gA[:, 0, 0], gA[:, 0, 1], gA[:, 1, 0], gA[:, 1, 1] = ga00, ga01, ga10, ga11
+    gB = np.empty((len(gb0), 2, 1))
+    gB[:, 0, 0], gB[:, 1, 0] = gb0, gb1
     return gA, gB
 
 

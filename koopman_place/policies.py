@@ -318,9 +318,13 @@ class KoopmanPolicy(PolicyBatch):
         def backward(grads):
             gw = -grads[-1][0].numpy()[:, 0, :]
             gc = -grads[-1][1].numpy()[:, 0]
-            gF = np.stack([(gw * W[:, 0]).sum(-1) + gc * b[:, 0],
-                           (gw * W[:, 1]).sum(-1) + gc * b[:, 1]], axis=-1)[:, None, :]
-            gW = np.stack([F0 * gw, F1 * gw], axis=1)
+            # np.stack's layouts, filled directly (np.stack costs more than the copies).
+            gF = np.empty((len(gc), 1, 2))
+            gF[:, 0, 0] = (gw * W[:, 0]).sum(-1) + gc * b[:, 0]
+            gF[:, 0, 1] = (gw * W[:, 1]).sum(-1) + gc * b[:, 1]
+            gW = np.empty((gw.shape[0], 2, gw.shape[1]))
+            np.multiply(F0, gw, out=gW[:, 0])
+            np.multiply(F1, gw, out=gW[:, 1])
             gb = np.concatenate([F0 * gc[:, None], F1 * gc[:, None]], axis=1)
             gA, gB = _acker2_backward(saved, gF)
             n = self.n_psi_layers
