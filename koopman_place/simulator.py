@@ -598,7 +598,8 @@ class FastSimulator:
         x0, theta, policy_index, ey, eu, X, Y, U = self._loop_arrays(x0, theta, T, policy_index,
                                                                      ey, eu)
         J = self._dims[2]
-        sigma = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (J,))
+        if not (type(sigma) is np.ndarray and sigma.shape == (J,) and sigma.dtype == np.float64):
+            sigma = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (J,))
         key = (float(gamma), sigma.tobytes())
         if self._score_constants is None or self._score_constants[0] != key:
             # The trainer passes the same gamma and sigma every epoch.
