@@ -203,13 +203,14 @@ def run_rngs(seeds, stream):
 def _draw(plant, rngs, n_runs, T, sigma=None):
     """Initial states, measurement noise and (optionally) exploration noise for each policy's runs."""
     x0, ey, eu = [], [], []
+    n_inputs = None if sigma is None else plant.n_inputs
     # One vectorised draw per policy, each from its own generator, so a
     # policy's runs do not depend on which other policies share the batch.
     for rng in rngs:
         x0.append(plant.sample_initial_states(n_runs, rng))
         ey.append(plant.measurement_noise(rng, n_runs, T))
         if sigma is not None:
-            eu.append(sigma * rng.standard_normal((n_runs, T - 1, plant.n_inputs)))
+            eu.append(sigma * rng.standard_normal((n_runs, T - 1, n_inputs)))
     if len(rngs) == 1:
         return x0[0], ey[0], (eu[0] if sigma is not None else None)
     cat = np.concatenate
@@ -413,7 +414,8 @@ def _score_grads(layers, S, rewards):
     adv = rewards - rewards.mean(dim=1, keepdim=True)
     w = adv * (-1.0 / B)
     loss = (w * S[..., -1]).sum(1)
-    flat = torch.einsum("pb,pbk->pk", w, S[..., :-1])
+    # The product einsum would form ("pb,pbk->pk"), bit for bit, without its parsing.
+    flat = torch.bmm(w.unsqueeze(1), S[..., :-1]).squeeze(1)
     grads, k = [], 0
     for W, b in layers:
         nW, nb = W[0].numel(), b.shape[-1]
@@ -546,11 +548,13 @@ class _TrainState:
     # ------------------------------------------------------------ an epoch
     def _active_batch(self):
         """Index arrays of the active policies, rebuilt only when the active set changes."""
-        idx = np.flatnonzero(self.active)
-        if self._batch is None or not np.array_equal(self._batch["idx"], idx):
+        key = self.active.tobytes()
+        if self._batch is None or self._batch["key"] != key:
+            idx = np.flatnonzero(self.active)
             pidx = np.repeat(idx, self.config.batch_size)
-            self._batch = {"idx": idx, "all": len(idx) == self.P, "sel": torch.from_numpy(idx),
-                           "pidx": pidx, "targets": self.targets[torch.from_numpy(pidx)]}
+            self._batch = {"key": key, "idx": idx, "all": len(idx) == self.P,
+                           "sel": torch.from_numpy(idx), "pidx": pidx,
+                           "targets": self.targets[torch.from_numpy(pidx)]}
         return self._batch
 
     def step(self):
@@ -585,15 +589,19 @@ class _TrainState:
         self.opt.zero_grad()
         backward(grads)
         flat = self.opt.flat_grad()
-        finite = torch.isfinite(loss) & torch.isfinite(flat[sel] if not batch["all"] else flat).all(1)
-        step_ok = finite & (ok if batch["all"] else ok[sel])
         if batch["all"]:
-            mask = step_ok
+            # The same tests as below, on (P,) numpy views: a fraction of the tensor ops' cost.
+            step_ok = (np.isfinite(loss.numpy()) & np.isfinite(flat.numpy()).all(1)
+                       & ok.numpy())
+            self.opt.step(step_ok, flat)
+            self.n_skipped[idx] += ~step_ok
         else:
+            finite = torch.isfinite(loss) & torch.isfinite(flat[sel]).all(1)
+            step_ok = finite & ok[sel]
             mask = torch.zeros(P, dtype=torch.bool)
             mask[sel] = step_ok
-        self.opt.step(mask, flat)
-        self.n_skipped[idx] += (~step_ok).numpy()
+            self.opt.step(mask, flat)
+            self.n_skipped[idx] += (~step_ok).numpy()
 
         self.hist_time[self.epoch - 1] = time.perf_counter() - self.t_start
         mean_r = rewards.mean(1).numpy()

@@ -347,6 +347,8 @@ class FastSimulator:
         self.plant = plant
         self.substeps = plant.rk4_substeps if substeps is None else int(substeps)
         n, D, J = plant.n_states, plant.n_outputs, plant.n_inputs
+        # The plant's dimensions, read once: each read of them asks CasADi.
+        self._dims = (n, D, J)
         self.layer_sizes = None
         if layer_sizes is not None:
             layer_sizes = tuple(int(s) for s in layer_sizes)
@@ -390,6 +392,7 @@ class FastSimulator:
         self._lib = _compiled.build_library(functions, driver)
         self.backend = "compiled" if self._lib is not None else "casadi-vm"
         self._maps = {}
+        self._score_constants = None
 
     def _score_function(self, x, ey, eu, theta, y, u_cl, x_next):
         """``(x, ey, eu, theta, S, c) -> (x_next, y, u, S_next)`` of :meth:`closed_loop_score`."""
@@ -534,7 +537,7 @@ class FastSimulator:
 
     def _loop_arrays(self, x0, theta, T, policy_index, ey, eu):
         """Checked, contiguous inputs of the closed loop and its empty outputs X, Y, U."""
-        p = self.plant
+        n, D, J = self._dims
         x0 = np.ascontiguousarray(x0, dtype=np.float64)
         theta = np.ascontiguousarray(theta, dtype=np.float64)
         N = x0.shape[0]
@@ -549,15 +552,14 @@ class FastSimulator:
                              f"[0, {theta.shape[0]})")
         ey = None if ey is None else np.ascontiguousarray(ey, dtype=np.float64)
         eu = None if eu is None else np.ascontiguousarray(eu, dtype=np.float64)
-        return (x0, theta, policy_index, ey, eu, np.empty((N, T, p.n_states)),
-                np.empty((N, T, p.n_outputs)), np.empty((N, T - 1, p.n_inputs)))
+        return (x0, theta, policy_index, ey, eu, np.empty((N, T, n)), np.empty((N, T, D)),
+                np.empty((N, T - 1, J)))
 
     def _loop_pointers(self, x0, theta, T, pidx, ey, eu, X, Y, U):
         """The leading arguments ``N, T, x0, ey, eu, theta, pidx`` of the compiled drivers."""
-        p = self.plant
-        n, D, J = p.n_states, p.n_outputs, p.n_inputs
+        n, D, J = self._dims
         N = x0.shape[0]
-        c = _compiled.as_c
+        c = _in_ptr
         return (_ll(N), _ll(T), c(x0, (N, n), "x0"),
                 None if ey is None else c(ey, (N, T, D), "ey"),
                 None if eu is None else c(eu, (N, T - 1, J), "eu"),
@@ -595,16 +597,21 @@ class FastSimulator:
                                "and a C compiler)")
         x0, theta, policy_index, ey, eu, X, Y, U = self._loop_arrays(x0, theta, T, policy_index,
                                                                      ey, eu)
-        J = self.plant.n_inputs
-        sigma = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (J,))
-        c_arr = np.ascontiguousarray(np.concatenate([[float(gamma)], 1.0 / sigma ** 2]))
+        J = self._dims[2]
+        if not (type(sigma) is np.ndarray and sigma.shape == (J,) and sigma.dtype == np.float64):
+            sigma = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (J,))
+        key = (float(gamma), sigma.tobytes())
+        if self._score_constants is None or self._score_constants[0] != key:
+            # The trainer passes the same gamma and sigma every epoch.
+            c_arr = np.ascontiguousarray(np.concatenate([[float(gamma)], 1.0 / sigma ** 2]))
+            self._score_constants = (key, c_arr, _compiled.as_c(c_arr, (J + 1,), "c"))
         S = np.empty((x0.shape[0], self.n_theta + 1))
-        c = _compiled.as_c
         bad = np.zeros(2, dtype=np.int64)
+        # X, Y, U, S and bad were made here, C-contiguous of the right shapes.
         self._check(self._lib.kp_closed_loop_score(
             *self._loop_pointers(x0, theta, T, policy_index, ey, eu, X, Y, U),
-            c(c_arr, (J + 1,), "c"), c(X, X.shape, "X"), c(Y, Y.shape, "Y"), c(U, U.shape, "U"),
-            c(S, S.shape, "S"), c(bad, (2,), "bad", np.int64)), "closed loop", bad)
+            self._score_constants[2], _ptr(X), _ptr(Y), _ptr(U), _ptr(S), _ptr(bad)),
+            "closed loop", bad)
         return Y, U, X, S
 
     def _closed_loop_vm(self, x0, theta, T, pidx, ey, eu, X, Y, U):
@@ -627,6 +634,18 @@ class FastSimulator:
 
 def _ll(v):
     return ctypes.c_longlong(int(v))
+
+
+def _in_ptr(array, shape, name, dtype=np.float64):
+    """:func:`koopman_place._compiled.as_c`, with its checks, as a cheaper ``void*``."""
+    if array.dtype != dtype or array.shape != shape or not array.flags.c_contiguous:
+        return _compiled.as_c(array, shape, name, dtype)        # raises
+    return ctypes.c_void_p(array.ctypes.data)
+
+
+def _ptr(array):
+    """Pointer to the data of an array known to be C-contiguous of the right dtype and shape."""
+    return ctypes.c_void_p(array.ctypes.data)
 
 
 def fast_simulator(plant, layer_sizes=None, substeps=None, score=False):
