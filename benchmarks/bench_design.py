@@ -95,12 +95,18 @@ def main():
     line("identification data, CVODES (data_integrator='cvodes')", t_cv)
     _, t_sn = _timed(kp.identify_sn, plant, [args.seed], 2, opts)
     line("SN fit (identify_sn), defaults", t_sn, 3.5)
+    from koopman_place.koopman import sn_fits_for
+    _, t_sn3 = _timed(sn_fits_for, plant, [(np.array(POLES), args.seed)], opts, {},
+                      restarts=opts.sn_restarts)
+    line(f"SN fits of one design: best of {opts.sn_restarts} (D21)", t_sn3, 3.5)
 
     for method in args.method:
         ctrl, t = _timed(kp.design_pole_placement, plant, POLES, method=method, seed=args.seed,
                          **overrides)
         info = ctrl.info
-        n = max(int(info.get("epochs_trained") or info.get("stop_epoch") or 0), 1)
+        # Starts trained side by side (D23) share the epochs of one training loop.
+        n = max(int(info.get("engine_epochs") or info.get("epochs_trained")
+                    or info.get("stop_epoch") or 0), 1)
         t_init = info.get("init_wall_time")
         line(f"design_pole_placement(method={method!r}), {args.options if overrides else 'defaults'}",
              t, 10)

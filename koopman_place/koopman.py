@@ -293,6 +293,10 @@ def design_koopman(plant, jobs, options, *, cache):
     epochs_trained = [all_results[j].stop_epoch + sum(all_results[len(jobs) + i].stop_epoch
                                                       for i, (jj, _) in enumerate(extra) if jj == j)
                       for j in range(len(jobs))]
+    # Epochs of the training loop a job took part in (its starts share them).
+    engine_epochs = [max([all_results[j].stop_epoch] + [all_results[len(jobs) + i].stop_epoch
+                                                         for i, (jj, _) in enumerate(extra) if jj == j])
+                     for j in range(len(jobs))]
     # A restart goes to the best-ranked start of a model not tried yet: the next in the
     # ranking is mostly the same model at another gain (D15), which stalls alike.
     tried = [list(starts[j]) if candidates and report[j]["ranking"] else []
@@ -324,6 +328,7 @@ def design_koopman(plant, jobs, options, *, cache):
         for i, j in enumerate(stuck):
             restarts[j] += 1
             epochs_trained[j] += retry_results[i].stop_epoch
+            engine_epochs[j] += retry_results[i].stop_epoch
             # A retry that never moved off its start is only a different start:
             # the ranking (D17) already preferred the first one.
             if (retry_results[i].best_epoch > 0
@@ -350,6 +355,7 @@ def design_koopman(plant, jobs, options, *, cache):
                 "init": report[j]["chosen"], "init_validation": report[j]["validation"],
                 "init_selection": report[j].get("selection", {}),
                 "restarts": restarts[j], "epochs_trained": epochs_trained[j],
+                "engine_epochs": engine_epochs[j],
                 "tried_starts": list(report[j].get("tried", []))}
         if len(starts[j]) > 1:
             info["starts"] = starts[j]
