@@ -1,8 +1,10 @@
 """The SN (Koopman autoencoder) fit: speed of the default solver, and candidate solvers.
 
 ``--speed`` (the default) times the default ``solver="adam"`` (minibatch Adam
-with the hand-written gradient, "new") against ``solver="adam-autograd"``
-(the same algorithm through torch autograd, "old"), measured in the same run,
+with the hand-written gradient) with its default ``kernel="compiled"`` (one C
+call per epoch, decision D20) against ``kernel="numpy"`` and against
+``solver="adam-autograd"`` (the same algorithm through torch autograd),
+measured in the same run,
 at the settings of ``design_pole_placement`` at its defaults, on
 ``identification_data(vanderpol, seeds, 100, 200)``:
 
@@ -89,32 +91,32 @@ def _max_difference(a, b):
 
 
 def speed(batched_epochs):
-    """The default solver against its autograd reference: one fit, ten fits batched, identify_sn."""
+    """The default solver and kernel against the numpy kernel and autograd: one fit, ten fits, identify_sn."""
     plant = systems.vanderpol()
     opts = DesignOptions()
-    print("one fit (vanderpol, seed 0, P = 1, defaults), old = solver='adam-autograd', new = solver='adam'")
+    kinds = (("autograd", dict(solver="adam-autograd")), ("numpy", dict(solver="adam", kernel="numpy")),
+             ("compiled", dict(solver="adam", kernel="compiled")))
+    print("one fit (vanderpol, seed 0, P = 1, defaults): solver='adam-autograd', solver='adam' with "
+          "kernel='numpy', and the default kernel='compiled' (D20)")
     Y, U = identification_data(plant, [0], opts.n_sequences, opts.T)
-    new, w_new, c_new = _fit(Y, U, 0, _config(2, solver="adam"))
-    old, w_old, c_old = _fit(Y, U, 0, _config(2, solver="adam-autograd"))
-    steps = old.history["train_loss"].shape[1]
-    print(f"  {'':4s} {'wall s':>8s} {'cpu s':>8s} {'held-out loss':>15s} {'best epoch':>10s} {'epochs':>6s}")
-    for name, f, w, c in (("old", old, w_old, c_old), ("new", new, w_new, c_new)):
-        print(f"  {name:4s} {w:8.2f} {c:8.2f} {f.validation_loss[0]:15.10f} {f.best_epoch[0]:10d} "
-              f"{f.history['train_loss'].shape[1]:6d}")
-    print(f"  ratio old/new: wall {w_old / w_new:.1f}, cpu {c_old / c_new:.1f}; new per epoch "
-          f"{1e3 * c_new / steps:.1f} ms cpu; largest parameter difference {_max_difference(old, new):.2e}; "
-          f"held-out loss difference {abs(old.validation_loss[0] - new.validation_loss[0]):.2e}")
+    fits = {name: _fit(Y, U, 0, _config(2, **kw)) for name, kw in kinds}
+    ref, w_ref, c_ref = fits["compiled"]
+    print(f"  {'':9s} {'wall s':>8s} {'cpu s':>8s} {'x compiled':>10s} {'held-out loss':>16s} "
+          f"{'best epoch':>10s} {'epochs':>6s} {'max param diff':>14s}")
+    for name, (f, w, c) in fits.items():
+        print(f"  {name:9s} {w:8.2f} {c:8.2f} {c / c_ref:10.1f} {f.validation_loss[0]:16.12f} "
+              f"{f.best_epoch[0]:10d} {f.history['train_loss'].shape[1]:6d} {_max_difference(f, ref):14.2e}")
 
     seeds = list(range(10))
-    print(f"P = 10 batched (seeds 0..9), {batched_epochs} epochs each")
+    print(f"P = 10 fits (seeds 0..9), {batched_epochs} epochs each")
     Y, U = identification_data(plant, seeds, opts.n_sequences, opts.T)
     cap = {"max_epochs": batched_epochs}
-    new, w_new, c_new = _fit(Y, U, seeds, _config(2, solver="adam", **cap))
-    old, w_old, c_old = _fit(Y, U, seeds, _config(2, solver="adam-autograd", **cap))
-    print(f"  old: wall {w_old:.2f} s, cpu {c_old:.2f} s; new: wall {w_new:.2f} s, cpu {c_new:.2f} s; "
-          f"ratio wall {w_old / w_new:.1f}, cpu {c_old / c_new:.1f}; largest parameter difference "
-          f"{_max_difference(old, new):.2e}; largest held-out loss difference "
-          f"{np.abs(old.validation_loss - new.validation_loss).max():.2e}")
+    fits = {name: _fit(Y, U, seeds, _config(2, **kw, **cap)) for name, kw in kinds}
+    ref, w_ref, c_ref = fits["compiled"]
+    for name, (f, w, c) in fits.items():
+        print(f"  {name:9s} wall {w:7.2f} s, cpu {c:7.2f} s ({c / c_ref:5.1f} x compiled); largest "
+              f"parameter difference {_max_difference(f, ref):.2e}, held-out loss difference "
+              f"{np.abs(f.validation_loss - ref.validation_loss).max():.2e}")
 
     t0, c0 = time.perf_counter(), time.process_time()
     koopman_place.identify_sn(plant, [0], 2, DesignOptions())
@@ -136,7 +138,7 @@ def _parse_overrides(text):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     mode = parser.add_mutually_exclusive_group()
-    mode.add_argument("--speed", action="store_true", help="time solver='adam' against 'adam-autograd' (default)")
+    mode.add_argument("--speed", action="store_true", help="time the default SN fit against the numpy kernel and autograd (default)")
     mode.add_argument("--quality", action="store_true", help="compare --new with --old on the control error")
     parser.add_argument("--batched-epochs", type=int, default=10, help="epochs of the P = 10 timing (--speed)")
     parser.add_argument("--systems", nargs="+",
