@@ -410,8 +410,7 @@ def _fit_one_adam(theta, Ytr, Utr, Yva, Uva, seed, config, D, K, J, H):
     L = config.horizon
     theta = theta.copy()
     grad = np.zeros_like(theta)
-    X_tr, U_tr = _window_arrays(Ytr, Utr, L)
-    n_windows = X_tr.shape[0]
+    n_windows = Ytr.shape[0] * (Ytr.shape[1] - L)
     batch = min(config.batch_size, n_windows)
     n_steps = max(1, n_windows // batch)
     f_va = _SNSequenceLoss(Yva, Uva, L, config.weights, theta, D, K, J, H)
@@ -427,6 +426,7 @@ def _fit_one_adam(theta, Ytr, Utr, Yva, Uva, seed, config, D, K, J, H):
         def run_epoch():
             return fast.epoch(shuffle.permutation(n_windows)[:n_steps * batch].reshape(n_steps, batch))
     else:
+        X_tr, U_tr = _window_arrays(Ytr, Utr, L)
         run_epoch = _numpy_epochs(theta, grad, opt, X_tr, U_tr, shuffle, batch, n_steps, config, D, K, J, H)
     for epoch in range(config.max_epochs):
         train_loss = run_epoch()
