@@ -182,14 +182,18 @@ def _with_further_starts(policy, jobs, report, candidates, n_starts, options):
     return _concat(policy, more), extra
 
 
-def _keep_best_start(all_results, jobs, extra):
-    """Per job, the batch index of its start of lowest best validation error (the first on ties)."""
-    member = list(range(len(jobs)))
+def _start_indices(jobs, extra):
+    """Per job, the batch indices of its starts: the job's own first, then its appended ones."""
+    own = [[j] for j in range(len(jobs))]
     for i, (j, _) in enumerate(extra):
-        k = len(jobs) + i
-        if all_results[k].best_validation_error < all_results[member[j]].best_validation_error:
-            member[j] = k
-    return member
+        own[j].append(len(jobs) + i)
+    return own
+
+
+def _keep_best_start(all_results, own):
+    """Per job, the batch index of its start (`own`: :func:`_start_indices`) of lowest best
+    validation error, the first on ties."""
+    return [min(ks, key=lambda k: all_results[k].best_validation_error) for ks in own]
 
 
 def _probe_other_family(plant, jobs, options, report, candidates, results, restarts,
@@ -283,20 +287,18 @@ def design_koopman(plant, jobs, options, *, cache):
     # The chosen start and the best starts of further model families, side by side (D23).
     final, extra = _with_further_starts(policy, jobs, report, candidates, options.starts, options)
     all_results = _train(plant, final, jobs + [jobs[j] for j, _ in extra], options)
-    member = _keep_best_start(all_results, jobs, extra)
+    own = _start_indices(jobs, extra)
+    member = _keep_best_start(all_results, own)
     results = [all_results[m] for m in member]
-    starts = [_starts_of(j, report, all_results, jobs, extra) for j in range(len(jobs))]
+    starts = [_starts_of(ks, report[j]["chosen"], all_results, jobs, extra) for j, ks in enumerate(own)]
     for j, m in enumerate(member):
         if m != j:
             report[j]["chosen"] = extra[m - len(jobs)][1]
     restarts = [0] * len(jobs)
-    epochs_trained = [all_results[j].stop_epoch + sum(all_results[len(jobs) + i].stop_epoch
-                                                      for i, (jj, _) in enumerate(extra) if jj == j)
-                      for j in range(len(jobs))]
+    stops = [[all_results[k].stop_epoch for k in ks] for ks in own]
+    epochs_trained = [sum(st) for st in stops]
     # Epochs of the training loop a job took part in (its starts share them).
-    engine_epochs = [max([all_results[j].stop_epoch] + [all_results[len(jobs) + i].stop_epoch
-                                                         for i, (jj, _) in enumerate(extra) if jj == j])
-                     for j in range(len(jobs))]
+    engine_epochs = [max(st) for st in stops]
     # A restart goes to the best-ranked start of a model not tried yet: the next in the
     # ranking is mostly the same model at another gain (D15), which stalls alike.
     tried = [list(starts[j]) if candidates and report[j]["ranking"] else []
@@ -470,7 +472,8 @@ def design_pathwise(plant, jobs, options, *, cache):
     all_results = train_pathwise(plant, batch, batch.poles, seeds, _pathwise_config(options),
                                  callback=options.callback)
     # member[j]: the index in `batch` of job j's kept policy.
-    member = _keep_best_start(all_results, jobs, extra_starts)
+    own = _start_indices(jobs, extra_starts)
+    member = _keep_best_start(all_results, own)
     wall = time.perf_counter() - t0
     out = []
     for j, (target, seed) in enumerate(jobs):
@@ -480,7 +483,7 @@ def design_pathwise(plant, jobs, options, *, cache):
         chosen = report[j]["chosen"] if m == j else extra_starts[m - len(jobs)][1]
         info.update(init=chosen, init_validation=report[j]["validation"],
                     gradient="pathwise", init_wall_time=t_init)
-        mine = _starts_of(j, report, all_results, jobs, extra_starts)
+        mine = _starts_of(own[j], report[j]["chosen"], all_results, jobs, extra_starts)
         if len(mine) > 1:
             info["pathwise_starts"] = mine
         out.append(PolePlacementController(
@@ -489,13 +492,11 @@ def design_pathwise(plant, jobs, options, *, cache):
     return out
 
 
-def _starts_of(j, report, all_results, jobs, extra):
-    """Job j's trained starts, by name, with their best validation errors (its first start first)."""
-    out = {report[j]["ranking"][0] if report[j]["ranking"] else report[j]["chosen"]:
-           float(all_results[j].best_validation_error)}
-    out.update({name: float(all_results[len(jobs) + i].best_validation_error)
-                for i, (jj, name) in enumerate(extra) if jj == j})
-    return out
+def _starts_of(ks, first, all_results, jobs, extra):
+    """A job's trained starts (batch indices `ks`, the first named `first`), by name, with their
+    best validation errors."""
+    names = [first] + [extra[k - len(jobs)][1] for k in ks[1:]]
+    return {name: float(all_results[k].best_validation_error) for name, k in zip(names, ks)}
 
 
 def _concat(a, b):

@@ -444,7 +444,7 @@ def closed_loop_torch(plant, theta, x0, T, policy_index=None, ey=None, layer_siz
     ey : numpy.ndarray, shape (N, T, D), optional
     layer_sizes : sequence of int
         Widths ``(D, ..., J)`` of the policy.
-    clamp_gradient : {"exact", "straight-through"}
+    clamp_gradient : {"exact", "straight-through", "straight-through-all"}
         See :class:`AdjointSimulator`.
 
     Returns

@@ -62,8 +62,8 @@ class PathwiseConfig:
     lr_schedule : {"constant", "cosine"}
         "cosine" multiplies every learning rate by ``(1 + cos(pi s / max_steps)) / 2``
         at step ``s`` (from 1 at the start to 0 at `max_steps`).
-    clamp_gradient : {"exact", "straight-through"}
-        Derivative of the plant's state clamp in the adjoint (see
+    clamp_gradient : {"exact", "straight-through", "straight-through-all"}
+        Derivative of the plant's state clamp (and input clip) in the adjoint (see
         :class:`koopman_place.pathwise.AdjointSimulator`); the validation
         and the forward runs do not depend on it.
     """
