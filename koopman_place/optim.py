@@ -40,7 +40,7 @@ class BatchedAdam:
         self.m = np.zeros((P, n))
         self.v = np.zeros((P, n))
         self.steps = np.zeros(P)
-        self._scratch = self._update = None
+        self._scratch = None
 
     @torch.no_grad()
     def flat_grad(self):
@@ -63,32 +63,32 @@ class BatchedAdam:
         bc1 = 1 - self.beta1 ** s
         bc2 = 1 - self.beta2 ** s
         b1, b2 = self.beta1, self.beta2
+        m, v, t, update = self._buffers(g)
+        # The new moments and the update in scratch arrays, the operations in the order of
+        # (lr / bc1) * m / (sqrt(v) / sqrt(bc2) + eps), without temporaries.
         # Non-finite gradients only reach masked-out rows, which are discarded below.
         with np.errstate(invalid="ignore", over="ignore"):
-            if mask.all():
-                # The moments are updated in place: the same operations, in the same
-                # order, as the out-of-place formula below, without its temporaries.
-                m, v, t = self.m, self.v, self._buffer(g)
-                np.multiply(m, b1, out=m)
-                np.multiply(g, 1 - b1, out=t)
-                m += t
-                np.multiply(v, b2, out=v)
-                np.multiply(g, g, out=t)
-                t *= 1 - b2
-                v += t
-                update = np.sqrt(v, out=t)
-                update /= np.sqrt(bc2)
-                update += self.eps
-                np.divide(np.multiply(self.lr / bc1, m, out=self._update), update, out=update)
-            else:
-                m = self.m * b1 + g * (1 - b1)
-                v = self.v * b2 + g * g * (1 - b2)
-                update = (self.lr / bc1) * m / (np.sqrt(v) / np.sqrt(bc2) + self.eps)
-                # A masked-out policy keeps its moments and parameters exactly.
-                mk = mask[:, None]
-                self.m = np.where(mk, m, self.m)
-                self.v = np.where(mk, v, self.v)
-                update = np.where(mk, update, 0.0)
+            np.multiply(self.m, b1, out=m)
+            np.multiply(g, 1 - b1, out=t)
+            m += t
+            np.multiply(self.v, b2, out=v)
+            np.multiply(g, g, out=t)
+            t *= 1 - b2
+            v += t
+            np.sqrt(v, out=update)
+            update /= np.sqrt(bc2)
+            update += self.eps
+            np.divide(np.multiply(self.lr / bc1, m, out=t), update, out=update)
+        if mask.all():
+            # The scratch arrays become the moments; the old moments the next scratch.
+            self.m, self._scratch[0] = m, self.m
+            self.v, self._scratch[1] = v, self.v
+        else:
+            # A masked-out policy keeps its moments and parameters exactly.
+            mk = mask[:, None]
+            np.copyto(self.m, m, where=mk)
+            np.copyto(self.v, v, where=mk)
+            update[~mask] = 0.0
         k = 0
         for p, n in zip(self.params, self._sizes):
             if p.dtype == torch.float64 and p.is_contiguous():
@@ -101,10 +101,10 @@ class BatchedAdam:
                            .reshape(p.shape).to(p.dtype))
             k += n
 
-    def _buffer(self, g):
-        """Scratch arrays shaped like the moments (reused across steps)."""
-        if self._scratch is None or self._scratch.shape != g.shape:
-            self._scratch, self._update = np.empty_like(self.m), np.empty_like(self.m)
+    def _buffers(self, g):
+        """Four scratch arrays shaped like the moments, reused across steps."""
+        if self._scratch is None or self._scratch[0].shape != g.shape:
+            self._scratch = [np.empty_like(self.m) for _ in range(4)]
         return self._scratch
 
     def zero_grad(self):
