@@ -278,9 +278,19 @@ def build_library(functions, driver_source):
     return ctypes.CDLL(lib_path)
 
 
-def as_c(array, shape, name, dtype=np.float64):
-    """Check that `array` is C-contiguous of `dtype` and `shape`, and return its pointer."""
+def _check_c(array, shape, name, dtype):
     if array.dtype != dtype or not array.flags.c_contiguous or array.shape != tuple(shape):
         raise ValueError(f"{name}: expected a C-contiguous {np.dtype(dtype).name} array of shape "
                          f"{tuple(shape)}, got {array.dtype} {array.shape}")
+
+
+def as_c(array, shape, name, dtype=np.float64):
+    """Check that `array` is C-contiguous of `dtype` and `shape`, and return its pointer."""
+    _check_c(array, shape, name, dtype)
     return array.ctypes.data_as(_i_ptr if dtype == np.int64 else _c_ptr)
+
+
+def as_void_p(array, shape, name, dtype=np.float64):
+    """:func:`as_c` as a ``ctypes.c_void_p``: the same checks, a pointer cheaper to form."""
+    _check_c(array, shape, name, dtype)
+    return ctypes.c_void_p(array.ctypes.data)

@@ -20,7 +20,7 @@ import ctypes
 
 import numpy as np
 
-from ._compiled import as_c, build_library, lane_helpers
+from ._compiled import as_void_p, build_library, lane_helpers
 
 LANES = 8
 
@@ -258,10 +258,6 @@ def sn_kernel(D, K, J, H, L, weights):
     return _LIBS[key]
 
 
-def _ptr(a, shape, name, dtype=np.float64):
-    return ctypes.cast(as_c(a, shape, name, dtype), ctypes.c_void_p)
-
-
 class CompiledSNEpoch:
     """One fit's compiled minibatch Adam on the standardised sequences ``Y (N, T, D)``, ``U (N, T-1, J)``.
 
@@ -291,19 +287,20 @@ class CompiledSNEpoch:
         order = np.ascontiguousarray(order, dtype=np.int64)
         n = self.theta.shape[0]
         return self.lib.kp_sn_epoch(
-            _ptr(self.Y, self.Y.shape, "Y"), _ptr(self.U, self.U.shape, "U"), self.T,
-            _ptr(order, order.shape, "order", np.int64), order.shape[0], order.shape[1],
-            _ptr(self.theta, (n,), "theta"), _ptr(self.grad, (n,), "grad"),
-            _ptr(self.m, (n,), "m"), _ptr(self.v, (n,), "v"),
-            _ptr(self.taken, (1,), "taken", np.int64), _ptr(self.c1, self.c1.shape, "c1"),
-            _ptr(self.c2, self.c2.shape, "c2"), len(self.c1), self.beta1, self.beta2, self.eps)
+            as_void_p(self.Y, self.Y.shape, "Y"), as_void_p(self.U, self.U.shape, "U"), self.T,
+            as_void_p(order, order.shape, "order", np.int64), order.shape[0], order.shape[1],
+            as_void_p(self.theta, (n,), "theta"), as_void_p(self.grad, (n,), "grad"),
+            as_void_p(self.m, (n,), "m"), as_void_p(self.v, (n,), "v"),
+            as_void_p(self.taken, (1,), "taken", np.int64), as_void_p(self.c1, self.c1.shape, "c1"),
+            as_void_p(self.c2, self.c2.shape, "c2"), len(self.c1), self.beta1, self.beta2, self.eps)
 
     def loss_and_grad(self, idx):
         """The loss of the windows `idx` and its gradient (a new array), without a step."""
         idx = np.ascontiguousarray(idx, dtype=np.int64)
         n = self.theta.shape[0]
         grad = np.zeros(n)
-        loss = self.lib.kp_sn_loss(_ptr(self.Y, self.Y.shape, "Y"), _ptr(self.U, self.U.shape, "U"),
-                                   self.T, _ptr(idx, idx.shape, "idx", np.int64), len(idx),
-                                   _ptr(self.theta, (n,), "theta"), _ptr(grad, (n,), "grad"))
+        loss = self.lib.kp_sn_loss(
+            as_void_p(self.Y, self.Y.shape, "Y"), as_void_p(self.U, self.U.shape, "U"), self.T,
+            as_void_p(idx, idx.shape, "idx", np.int64), len(idx),
+            as_void_p(self.theta, (n,), "theta"), as_void_p(grad, (n,), "grad"))
         return loss, grad

@@ -559,7 +559,7 @@ class FastSimulator:
         """The leading arguments ``N, T, x0, ey, eu, theta, pidx`` of the compiled drivers."""
         n, D, J = self._dims
         N = x0.shape[0]
-        c = _in_ptr
+        c = _compiled.as_void_p
         return (_ll(N), _ll(T), c(x0, (N, n), "x0"),
                 None if ey is None else c(ey, (N, T, D), "ey"),
                 None if eu is None else c(eu, (N, T - 1, J), "eu"),
@@ -634,13 +634,6 @@ class FastSimulator:
 
 def _ll(v):
     return ctypes.c_longlong(int(v))
-
-
-def _in_ptr(array, shape, name, dtype=np.float64):
-    """:func:`koopman_place._compiled.as_c`, with its checks, as a cheaper ``void*``."""
-    if array.dtype != dtype or array.shape != shape or not array.flags.c_contiguous:
-        return _compiled.as_c(array, shape, name, dtype)        # raises
-    return ctypes.c_void_p(array.ctypes.data)
 
 
 def _ptr(array):
