@@ -202,19 +202,22 @@ def run_rngs(seeds, stream):
 
 def _draw(plant, rngs, n_runs, T, sigma=None):
     """Initial states, measurement noise and (optionally) exploration noise for each policy's runs."""
-    x0, ey, eu = [], [], []
-    n_inputs = None if sigma is None else plant.n_inputs
+    P, n, D = len(rngs), plant.n_states, plant.n_outputs
+    x0 = np.empty((P * n_runs, n))
+    ey = np.empty((P * n_runs, T, D))
+    eu = None if sigma is None else np.empty((P * n_runs, T - 1, plant.n_inputs))
     # One vectorised draw per policy, each from its own generator, so a
-    # policy's runs do not depend on which other policies share the batch.
-    for rng in rngs:
-        x0.append(plant.sample_initial_states(n_runs, rng))
-        ey.append(plant.measurement_noise(rng, n_runs, T))
-        if sigma is not None:
-            eu.append(sigma * rng.standard_normal((n_runs, T - 1, n_inputs)))
-    if len(rngs) == 1:
-        return x0[0], ey[0], (eu[0] if sigma is not None else None)
-    cat = np.concatenate
-    return cat(x0), cat(ey), (cat(eu) if sigma is not None else None)
+    # policy's runs do not depend on which other policies share the batch;
+    # the draws land in place, in the order x0, ey, eu of each generator.
+    for i, rng in enumerate(rngs):
+        rows = slice(i * n_runs, (i + 1) * n_runs)
+        x0[rows] = plant.sample_initial_states(n_runs, rng)
+        plant.measurement_noise(rng, n_runs, T, out=ey[rows])
+        if eu is not None:
+            rng.standard_normal(out=eu[rows])
+    if eu is not None:
+        eu *= sigma
+    return x0, ey, eu
 
 
 def closed_loop_runs(plant, policy, x0, T, policy_index=None, ey=None, eu=None):

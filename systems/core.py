@@ -382,11 +382,26 @@ class ControlSystem(LinearizationMixin):
             Y = Y + self.noise_std * self._rng(seed).standard_normal(Y.shape)
         return Y
 
-    def measurement_noise(self, rng, n_runs, T):
-        """Draw the measurement noise of `n_runs` runs of `T` samples, ``(N, T, D)``."""
+    def measurement_noise(self, rng, n_runs, T, out=None):
+        """Draw the measurement noise of `n_runs` runs of `T` samples, ``(N, T, D)``.
+
+        `out`, a C-contiguous float64 array of that shape, receives the
+        noise (the same numbers) instead of a new array.
+        """
+        shape = (n_runs, T, self.n_outputs)
+        if out is None:
+            if self.noise_std == 0:
+                return np.zeros(shape)
+            return self.noise_std * rng.standard_normal(shape)
+        if out.shape != shape or out.dtype != np.float64:
+            raise ValueError(f"out must be a float64 array of shape {shape}, got "
+                             f"{out.dtype} {out.shape}")
         if self.noise_std == 0:
-            return np.zeros((n_runs, T, self.n_outputs))
-        return self.noise_std * rng.standard_normal((n_runs, T, self.n_outputs))
+            out.fill(0.0)
+            return out
+        rng.standard_normal(out=out)
+        out *= self.noise_std
+        return out
 
     def _output_batch(self, x):
         if self.output is self.states:

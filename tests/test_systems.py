@@ -224,3 +224,14 @@ def test_bad_simulation_input():
     unbounded = systems.ControlSystem(states=x, inputs=u, rhs=ca.vertcat(x[1], u))
     with pytest.raises(ValueError, match="no finite input bounds"):
         unbounded.random_control_data(2, 10)
+
+
+def test_measurement_noise_into_out_is_the_same_draw():
+    plant = systems.vanderpol()
+    a = plant.measurement_noise(np.random.default_rng(4), 3, 20)
+    out = np.empty((3, 20, plant.n_outputs))
+    b = plant.measurement_noise(np.random.default_rng(4), 3, 20, out=out)
+    assert b is out
+    np.testing.assert_array_equal(a, out)
+    with pytest.raises(ValueError, match="out"):
+        plant.measurement_noise(np.random.default_rng(4), 3, 20, out=np.empty((3, 21, 2)))
