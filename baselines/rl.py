@@ -59,7 +59,7 @@ def design_rl_pathwise(plant, jobs, options, *, cache=None):
                             lr=options.pathwise_lr, T=options.T, delay=options.delay,
                             eval_every=options.pathwise_eval_every,
                             patience=options.pathwise_patience, n_validation=options.n_validation,
-                            matching=options.matching)
+                            matching=options.matching, dmd=options.dmd_kernel)
     results = train_pathwise(plant, policy, targets, seeds, config, callback=options.callback)
     wall = time.perf_counter() - t0
     return [PolePlacementController(

@@ -5,6 +5,7 @@ import itertools
 import numpy as np
 import torch
 
+from . import _dmd_kernel
 from ._validation import as_positive_int
 
 __all__ = ["hankel_dmd_eigvals", "eigenvalue_error", "MATCHINGS"]
@@ -157,6 +158,35 @@ def _hankel_dmd_eigvals_unsorted(Yt, delay, rank):
     # Ahat = U^T H2 V S^-1 with V = H1^T U S^-1, i.e. U^T (H2 H1^T) U S^-2.
     A_hat = (U.mT @ G[..., D:, :rows] @ U) * s2_inv.unsqueeze(-2)
     return torch.linalg.eigvals(A_hat)
+
+
+DMD_KERNELS = ("compiled", "torch")
+
+
+def _hankel_dmd_eigvals_kernel(Yt, delay, rank, kernel="compiled"):
+    """:func:`_hankel_dmd_eigvals_unsorted` on the compiled kernel, where it serves.
+
+    ``kernel="compiled"`` (decision D25 of the README) computes ``Ahat`` of
+    every run in C (:mod:`koopman_place._dmd_kernel`: the same algorithm,
+    equal to rounding) and falls back to the torch path without a compiler,
+    for ``D * delay`` above the kernel's limit, and for any run whose
+    eigen-solve did not converge; ``"torch"`` is the torch path. Same input
+    contract as :func:`_hankel_dmd_eigvals_unsorted`.
+    """
+    T, D = Yt.shape[-2:]
+    if kernel == "torch" or not _dmd_kernel.supported(D, delay, rank):
+        return _hankel_dmd_eigvals_unsorted(Yt, delay, rank)
+    batch = Yt.shape[:-2]
+    flat = Yt.reshape(-1, T, D)
+    got = _dmd_kernel.dmd_ahat(flat.numpy(), delay, rank, _TINY, _EPS)
+    if got is None:
+        return _hankel_dmd_eigvals_unsorted(Yt, delay, rank)
+    A, redo = got
+    lam = torch.linalg.eigvals(torch.from_numpy(A))
+    if redo is not None:
+        idx = torch.from_numpy(np.flatnonzero(redo))
+        lam[idx] = _hankel_dmd_eigvals_unsorted(flat[idx], delay, rank)
+    return lam.reshape(batch + (rank,))
 
 
 MATCHINGS = ("nearest", "one-to-one")

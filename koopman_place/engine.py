@@ -26,9 +26,10 @@ import torch
 
 from ._validation import check_pole_batch
 from .dmd import (
+    DMD_KERNELS,
     MATCHINGS,
     _eigenvalue_error_unchecked,
-    _hankel_dmd_eigvals_unsorted,
+    _hankel_dmd_eigvals_kernel,
     eigenvalue_error,
     hankel_dmd_eigvals,
 )
@@ -100,6 +101,11 @@ class TrainConfig:
         policy is evaluated again on the recorded runs in torch and
         back-propagated by hand. Both compute the same gradient, equal to
         rounding; "torch" is also used without a C compiler.
+    dmd : {"compiled", "torch"}
+        How the reward's Hankel DMD is computed (decision D25 of the README):
+        by the compiled kernel (default; the same algorithm, equal to
+        rounding) or by the torch path of
+        :func:`~koopman_place.dmd.hankel_dmd_eigvals`.
     """
 
     max_epochs: int = 10_000
@@ -117,12 +123,15 @@ class TrainConfig:
     progress: object = None
     matching: str = "nearest"
     score: str = "compiled"
+    dmd: str = "compiled"
 
     def __post_init__(self):
         if not isinstance(self.matching, str) or self.matching not in MATCHINGS:
             raise ValueError(f"matching must be one of {MATCHINGS}, got {self.matching!r}")
         if not isinstance(self.score, str) or self.score not in ("compiled", "torch"):
             raise ValueError(f"score must be 'compiled' or 'torch', got {self.score!r}")
+        if not isinstance(self.dmd, str) or self.dmd not in DMD_KERNELS:
+            raise ValueError(f"dmd must be one of {DMD_KERNELS}, got {self.dmd!r}")
         for name in ("max_epochs", "batch_size", "T", "delay", "eval_every", "patience",
                      "n_validation"):
             v = getattr(self, name)
@@ -244,12 +253,13 @@ def closed_loop_runs(plant, policy, x0, T, policy_index=None, ey=None, eu=None):
     return sim.closed_loop(x0, policy.theta(), T, policy_index, ey, eu)
 
 
-def _errors(Y, targets_per_run, delay, matching="nearest"):
+def _errors(Y, targets_per_run, delay, matching="nearest", dmd="compiled"):
     """Eigenvalue error of each run: ``Y (N, T, D)`` against its targets ``(N, K)`` -> ``(N,)`` numpy.
 
     Y comes from the simulator, the targets were checked once by the caller:
-    valid input takes the unchecked path of :mod:`koopman_place.dmd`, and
-    anything else the public functions, which raise the usual errors.
+    valid input takes the unchecked path of :mod:`koopman_place.dmd` (on the
+    compiled DMD kernel unless ``dmd="torch"``, decision D25), and anything
+    else the public functions, which raise the usual errors.
     """
     Yt = torch.from_numpy(Y) if isinstance(Y, np.ndarray) else Y
     t = (targets_per_run if torch.is_tensor(targets_per_run)
@@ -261,12 +271,12 @@ def _errors(Y, targets_per_run, delay, matching="nearest"):
     if not fast:
         return eigenvalue_error(t, hankel_dmd_eigvals(Yt, delay=delay, rank=K),
                                 matching=matching).numpy()
-    return _eigenvalue_error_unchecked(t, _hankel_dmd_eigvals_unsorted(Yt, delay, K),
+    return _eigenvalue_error_unchecked(t, _hankel_dmd_eigvals_kernel(Yt, delay, K, dmd),
                                        matching).numpy()
 
 
 def evaluate_policies(plant, policy, targets, n_runs=50, seed=123, T=200, delay=5,
-                      matching="nearest"):
+                      matching="nearest", dmd="torch"):
     """Eigenvalue errors of deterministic closed-loop runs, ``(P, n_runs)``.
 
     Every policy runs from the same initial states with the same measurement
@@ -283,9 +293,16 @@ def evaluate_policies(plant, policy, targets, n_runs=50, seed=123, T=200, delay=
     T, delay : int
     matching : {"nearest", "one-to-one"}, default "nearest"
         Pole matching of :func:`~koopman_place.dmd.eigenvalue_error`.
+    dmd : {"torch", "compiled"}, default "torch"
+        Hankel DMD of the runs: the reference torch path of
+        :func:`~koopman_place.dmd.hankel_dmd_eigvals` (default, so every
+        reported error is the reference's), or the compiled kernel of the
+        training reward (decision D25), equal to rounding.
     """
     if not isinstance(matching, str) or matching not in MATCHINGS:
         raise ValueError(f"matching must be one of {MATCHINGS}, got {matching!r}")
+    if not isinstance(dmd, str) or dmd not in DMD_KERNELS:
+        raise ValueError(f"dmd must be one of {DMD_KERNELS}, got {dmd!r}")
     P = policy.n_policies
     targets = check_pole_batch(np.broadcast_to(np.asarray(targets, dtype=complex),
                                                (P, np.shape(targets)[-1])), name="targets")
@@ -294,7 +311,7 @@ def evaluate_policies(plant, policy, targets, n_runs=50, seed=123, T=200, delay=
     ey = plant.measurement_noise(rng, n_runs, T)
     pidx = np.repeat(np.arange(P), n_runs)
     Y, _, _ = closed_loop_runs(plant, policy, np.tile(x0, (P, 1)), T, pidx, np.tile(ey, (P, 1, 1)))
-    return _errors(Y, targets[pidx], delay, matching).reshape(P, n_runs)
+    return _errors(Y, targets[pidx], delay, matching, dmd).reshape(P, n_runs)
 
 
 def policy_gradient_loss(layers, Y, U, rewards, sigma, gamma):
@@ -576,7 +593,7 @@ class _TrainState:
                                                           batch["pidx"], ey, eu)
         else:
             Y, U, _ = self.sim.closed_loop(x0, theta, T, batch["pidx"], ey, eu)
-        err = _errors(Y, batch["targets"], cfg.delay, cfg.matching)
+        err = _errors(Y, batch["targets"], cfg.delay, cfg.matching, cfg.dmd)
         rewards = torch.from_numpy(-err.reshape(Pa, B))
 
         if not batch["all"]:
@@ -627,7 +644,8 @@ class _TrainState:
         rows = (pidx * n_val) + np.tile(np.arange(n_val), len(idx))
         Y, _, _ = self.sim.closed_loop(self.x0_val[rows], self.policy.theta(), cfg.T, pidx,
                                        self.ey_val[rows])
-        err = _errors(Y, self.targets[torch.from_numpy(pidx)], cfg.delay, cfg.matching).reshape(
+        err = _errors(Y, self.targets[torch.from_numpy(pidx)], cfg.delay, cfg.matching,
+                      cfg.dmd).reshape(
             len(idx), n_val).mean(1)
         improved = np.zeros(self.P, dtype=bool)
         improved[idx] = err < self.best_err[idx] - cfg.min_delta

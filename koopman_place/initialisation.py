@@ -286,7 +286,7 @@ def validation_errors(plant, policy, targets, seeds, config, stream="validation"
     pidx = np.repeat(np.arange(P), n_val)
     Y, _, _ = sim.closed_loop(x0, policy.theta(), T, pidx, ey)
     tp = np.asarray(targets)[pidx]
-    return _errors(Y, tp, config.delay, config.matching).reshape(P, n_val).mean(1)
+    return _errors(Y, tp, config.delay, config.matching, config.dmd).reshape(P, n_val).mean(1)
 
 
 def _stack(cands):

@@ -431,7 +431,8 @@ def _pathwise_config(options):
                           matching=options.matching, backtrack=options.pathwise_backtrack,
                           lr_decay=options.pathwise_lr_decay,
                           lr_schedule=options.pathwise_lr_schedule,
-                          clamp_gradient=options.pathwise_clamp_gradient)
+                          clamp_gradient=options.pathwise_clamp_gradient,
+                          dmd=options.dmd_kernel)
 
 
 def _result_info(res, seed, wall, n_jobs):

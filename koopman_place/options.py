@@ -143,6 +143,13 @@ class DesignOptions:
         other initialisations with the same held-out sequences, and the fit
         of least held-out loss is kept (our choice: 3; 1 is the paper's). The
         SN baseline always uses the single fit.
+    dmd_kernel : {"compiled", "torch"}
+        How the Hankel DMD of the training reward, the validation runs and
+        the start selection is computed (decision D25 of the README): one C
+        call for all runs (default), or the torch path of
+        :func:`koopman_place.hankel_dmd_eigvals`; the same eigenvalues to
+        rounding. Reported errors (:meth:`PolePlacementController.evaluate`)
+        always use the torch path.
     sn_kernel : {"compiled", "numpy"}
         How the SN fit computes its minibatch Adam steps (decision D20 of the
         README): one generated C call per epoch (default), or the numpy/torch
@@ -215,6 +222,7 @@ class DesignOptions:
     data_integrator: str = "fast"
     score: str = "compiled"
     sn_kernel: str = "compiled"
+    dmd_kernel: str = "compiled"
     sn_restarts: int = 3
     starts: int = 2
     progress: object = None
@@ -322,6 +330,8 @@ class DesignOptions:
                              f"got {self.data_integrator!r}")
         if self.score not in ("compiled", "torch"):
             raise ValueError(f"score must be 'compiled' or 'torch', got {self.score!r}")
+        if self.dmd_kernel not in ("compiled", "torch"):
+            raise ValueError(f"dmd_kernel must be 'compiled' or 'torch', got {self.dmd_kernel!r}")
         if self.sn_kernel not in ("compiled", "numpy"):
             raise ValueError(f"sn_kernel must be 'compiled' or 'numpy', got {self.sn_kernel!r}")
         if self.progress is not None and not isinstance(self.progress, (bool, np.bool_)):
@@ -345,7 +355,8 @@ class DesignOptions:
                            gamma=self.gamma, sigma=self.sigma, T=self.T, delay=self.delay,
                            eval_every=self.eval_every, patience=self.patience,
                            n_validation=self.n_validation, max_cond=self.max_cond,
-                           progress=self.progress, matching=self.matching, score=self.score)
+                           progress=self.progress, matching=self.matching, score=self.score,
+                           dmd=self.dmd_kernel)
 
     def autoencoder_config(self, K):
         return AutoencoderConfig(K=K, hidden=self.hidden, horizon=self.horizon,

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from ._validation import check_pole_batch
+from .dmd import DMD_KERNELS
 from .dmd_loss import eigenvalue_loss
 from .engine import TrainResult, _draw, _errors, run_rngs
 from .optim import BatchedAdam, select_policies
@@ -66,6 +67,10 @@ class PathwiseConfig:
         Derivative of the plant's state clamp (and input clip) in the adjoint (see
         :class:`koopman_place.pathwise.AdjointSimulator`); the validation
         and the forward runs do not depend on it.
+    dmd : {"compiled", "torch"}
+        Hankel DMD of the validation runs (see
+        :class:`koopman_place.engine.TrainConfig`); the training loss is the
+        differentiable DMD of :mod:`koopman_place.dmd_loss` either way.
     """
 
     max_steps: int = 200
@@ -82,6 +87,7 @@ class PathwiseConfig:
     lr_decay: float = 0.5
     lr_schedule: str = "constant"
     clamp_gradient: str = "exact"
+    dmd: str = "compiled"
 
     def __post_init__(self):
         for name in ("max_steps", "batch_size", "T", "delay", "eval_every", "patience",
@@ -104,6 +110,8 @@ class PathwiseConfig:
                                 f"got {type(self.backtrack).__name__}")
             if not (self.backtrack >= 1 and math.isfinite(self.backtrack)):
                 raise ValueError(f"backtrack must be finite and at least 1, got {self.backtrack}")
+        if self.dmd not in DMD_KERNELS:
+            raise ValueError(f"dmd must be one of {DMD_KERNELS}, got {self.dmd!r}")
         if self.lr_schedule not in ("constant", "cosine"):
             raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
         if not (0 < self.lr_decay <= 1):
@@ -196,7 +204,8 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
         pidx = np.repeat(idx, n_val)
         rows = pidx * n_val + np.tile(np.arange(n_val), len(idx))
         Y, _, _ = sim.forward(x0_val[rows], theta, T, pidx, ey_val[rows])
-        err = _errors(Y, targets[pidx], delay, config.matching).reshape(len(idx), n_val).mean(1)
+        err = _errors(Y, targets[pidx], delay, config.matching, config.dmd).reshape(
+            len(idx), n_val).mean(1)
         improved = np.zeros(P, dtype=bool)
         improved[idx] = err < best_err[idx] - config.min_delta
         val_step[n_val_done] = step
