@@ -205,7 +205,7 @@ class TrainResult:
 
 def run_rngs(seeds, stream):
     """One generator per policy for a named stream, independent of the batch it trains in."""
-    tags = {"train": 1, "validation": 2, "evaluation": 3, "selection": 4}
+    tags = {"train": 1, "validation": 2, "evaluation": 3, "selection": 4, "check": 5}
     return [np.random.default_rng([int(s), tags[stream]]) for s in seeds]
 
 

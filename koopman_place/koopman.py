@@ -17,14 +17,14 @@ import numpy as np
 import torch
 
 from .controller import PolePlacementController, model_from_policy
-from .engine import train_policy_gradient
+from .engine import evaluate_policies, run_rngs, train_policy_gradient
 from .identification import identification_data, identify_sn
 from .initialisation import _stack, linear_candidates, select_initialisation
 from .policies import KoopmanPolicy
 from .registry import MethodSpec, register_method
 
 __all__ = ["design_koopman", "design_pathwise", "sn_fits_for", "koopman_policy_from_fits",
-           "initial_policy", "model_based_candidate", "METHOD", "PATHWISE"]
+           "initial_policy", "model_based_candidate", "check_errors", "METHOD", "PATHWISE"]
 
 
 def sn_fits_for(plant, jobs, options, cache, restarts=1):
@@ -254,6 +254,55 @@ def _probe_other_family(plant, jobs, options, report, candidates, results, resta
     return out
 
 
+def check_errors(plant, batch, member, jobs, options):
+    """Per job, the mean error of its kept policy ``batch[member[j]]`` on fresh check runs, or None.
+
+    The ``options.check_runs`` runs come from their own random stream of the
+    job's seed (``"check"`` of :func:`koopman_place.engine.run_rngs`), apart
+    from the training, validation and evaluation runs, so the error does
+    not share the luck of the validation runs that chose the parameters
+    (decision D24 of the README).
+    """
+    if options.check_runs == 0:
+        return [None] * len(jobs)
+    rngs = run_rngs([seed for _, seed in jobs], "check")
+    return [float(evaluate_policies(plant, batch.select(m), target, options.check_runs, rng,
+                                    options.T, options.delay, options.matching).mean())
+            for m, (target, _), rng in zip(member, jobs, rngs)]
+
+
+def _training_flags(res, check_error, won, options):
+    """The ``(flag, message)`` pairs a trained job earns (decision D24 of the README).
+
+    ``"no_progress"``: training never improved on its start (and no probe
+    won). ``"little_progress"``: the best validation error is less than
+    ``options.warn_ratio`` times below the start's, or every improvement came
+    in the first five validations before training stopped for patience.
+    ``"check_mismatch"``: the error on the
+    fresh check runs exceeds the best validation error by more than
+    ``options.warn_ratio``.
+    """
+    flags = []
+    if res.stop_reason == "interrupted":
+        return flags
+    best, ratio = res.best_validation_error, options.warn_ratio
+    if res.best_epoch == 0 and not won:
+        flags.append(("no_progress", f"end-to-end training never improved on its start "
+                                     f"(validation error {best:.4g}); the controller is that start"))
+    elif res.best_epoch > 0:
+        start = res.history["validation_error"][0]
+        # Stopped by patience with every improvement in the first five validations: stalled.
+        early = res.stop_reason == "patience" and res.best_epoch <= 5 * options.eval_every
+        if best * ratio > start or early:
+            flags.append(("little_progress", f"end-to-end training took the validation error "
+                                             f"only from {start:.4g} to {best:.4g}"
+                                             + (f", all by epoch {res.best_epoch}" if early else "")))
+    if check_error is not None and check_error > ratio * best:
+        flags.append(("check_mismatch", f"its error on fresh check runs, {check_error:.4g}, "
+                                        f"is more than {ratio:g}x its validation error {best:.4g}"))
+    return flags
+
+
 def design_koopman(plant, jobs, options, *, cache):
     """Controllers of the proposed method for each ``(poles, seed)`` job, trained as one batch.
 
@@ -345,6 +394,7 @@ def design_koopman(plant, jobs, options, *, cache):
         report[j]["tried"] = tried[j]
     probes = _probe_other_family(plant, jobs, options, report, candidates, results, restarts,
                                  epochs_trained, final, member)
+    checks = check_errors(plant, final, member, jobs, options)
     wall = time.perf_counter() - t0
     sn_fits = cache.get(sn_cache_key(options.sn_restarts), {})
     out = []
@@ -368,12 +418,14 @@ def design_koopman(plant, jobs, options, *, cache):
             if "restart_validation_loss" in fit.history:
                 info["sn_restart_validation_loss"] = fit.history["restart_validation_loss"].tolist()
         won = probes[j] is not None and probes[j]["won"]
-        if res.best_epoch == 0 and not won and res.stop_reason != "interrupted":
-            info["flag"] = "no_progress"
-            warnings.warn(f"design for poles {np.round(target, 4)} (seed {seed}): end-to-end "
-                          f"training never improved on its start {report[j]['chosen']!r} "
-                          f"(validation error {res.best_validation_error:.4g}) after "
-                          f"{restarts[j]} restart(s); the controller is that start",
+        if checks[j] is not None:
+            info["check_error"] = checks[j]
+        flags = _training_flags(res, checks[j], won, options)
+        if flags:
+            info["flag"], info["flags"] = flags[0][0], [f for f, _ in flags]
+            what = "; ".join(msg for _, msg in flags)
+            warnings.warn(f"design for poles {np.round(target, 4)} (seed {seed}), start "
+                          f"{report[j]['chosen']!r}, {restarts[j]} restart(s): {what}",
                           UserWarning, stacklevel=3)
         out.append(PolePlacementController(
             plant, "koopman", target, final.select(member[j]),

@@ -143,6 +143,19 @@ class DesignOptions:
         other initialisations with the same held-out sequences, and the fit
         of least held-out loss is kept (our choice: 3; 1 is the paper's). The
         SN baseline always uses the single fit.
+    check_runs : int
+        ``method="koopman"``: fresh closed-loop runs (their own random
+        stream, apart from training, validation and the evaluation seeds)
+        on which the kept controller is checked after training (our choice:
+        50; 0 skips the check); the error is ``info["check_error"]`` (decision
+        D24 of the README).
+    warn_ratio : float
+        ``method="koopman"``: a design is flagged, with a warning, when its
+        training improved the validation error of its start by less than
+        this factor or made all its progress in the first five validations
+        (``"little_progress"``), or when its check error exceeds its best
+        validation error by more than this factor (``"check_mismatch"``);
+        our choice: 2 (decision D24 of the README).
     dmd_kernel : {"compiled", "torch"}
         How the Hankel DMD of the training reward, the validation runs and
         the start selection is computed (decision D25 of the README): one C
@@ -225,6 +238,8 @@ class DesignOptions:
     dmd_kernel: str = "compiled"
     sn_restarts: int = 3
     starts: int = 2
+    check_runs: int = 50
+    warn_ratio: float = 2.0
     progress: object = None
     callback: object = None
 
@@ -238,7 +253,7 @@ class DesignOptions:
                               ("n_sequences", 2), ("pretrain_epochs", 1),
                               ("pretrain_patience", 1), ("sn_batch_size", 1), ("hidden", 1),
                               ("horizon", 1), ("probe_epochs", 0), ("sn_restarts", 1), ("starts", 1),
-                              ("init_selection_runs", 1)):
+                              ("init_selection_runs", 1), ("check_runs", 0)):
             setattr(self, name, _check_int(getattr(self, name), name, minimum))
         if self.T <= self.delay:
             raise ValueError(f"T ({self.T}) must exceed delay ({self.delay})")
@@ -320,6 +335,10 @@ class DesignOptions:
         if self.pathwise_lr_schedule not in ("constant", "cosine"):
             raise ValueError(f"pathwise_lr_schedule must be 'constant' or 'cosine', "
                              f"got {self.pathwise_lr_schedule!r}")
+        self.warn_ratio = _check_real(self.warn_ratio, "warn_ratio")
+        if self.warn_ratio <= 1:
+            raise ValueError(f"warn_ratio must be above 1 (a factor between two errors), "
+                             f"got {self.warn_ratio}")
         self.pathwise_starts = _check_int(self.pathwise_starts, "pathwise_starts", 1)
         if self.pathwise_clamp_gradient not in ("exact", "straight-through", "straight-through-all"):
             raise ValueError(f"pathwise_clamp_gradient must be 'exact', 'straight-through' or "
