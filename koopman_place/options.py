@@ -98,7 +98,8 @@ class DesignOptions:
     pathwise_lr : float
         Adam learning rate of the pathwise methods (our choice: 1e-3).
     pathwise_steps : int
-        Gradient steps at most of the pathwise methods (our choice: 600).
+        Gradient steps at most of the pathwise methods (our choice: 1,200;
+        decision D26 of the README).
     pathwise_eval_every, pathwise_patience : int
         Validation interval and patience of the pathwise methods, in steps
         (our choice: 5 and 100).
@@ -120,7 +121,8 @@ class DesignOptions:
     pathwise_starts : int
         ``method="pathwise"``: starts trained per job, the chosen start and
         the best-ranked starts of further model families (D16), the lowest
-        best validation error kept (our choice: 2; decision D22 of the README).
+        best validation error kept (our choice: 3; decisions D22 and D26 of
+        the README).
     operating_point : None, str or (array_like, array_like)
         Linearisation design only: ``(x_e, u_e)``, a rule (``"auto"``,
         ``"origin"``, ``"natural"``), or None for decision D9 of the README.
@@ -223,14 +225,14 @@ class DesignOptions:
     probe_epochs: int = 0
     init_selection_runs: int = 100
     pathwise_lr: float = 1e-3
-    pathwise_steps: int = 600
+    pathwise_steps: int = 1200
     pathwise_eval_every: int = 5
     pathwise_patience: int = 100
     pathwise_backtrack: object = None
     pathwise_lr_decay: float = 0.5
     pathwise_lr_schedule: str = "constant"
     pathwise_clamp_gradient: str = "exact"
-    pathwise_starts: int = 2
+    pathwise_starts: int = 3
     operating_point: object = None
     data_integrator: str = "fast"
     score: str = "compiled"

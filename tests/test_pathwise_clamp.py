@@ -116,7 +116,7 @@ def test_straight_through_training_is_deterministic():
         np.testing.assert_array_equal(r1.params[k], r2.params[k])
 
 
-def test_two_starts_keep_the_better_validation_error_and_two_starts_are_the_default():
+def test_further_starts_keep_the_better_validation_error_and_three_starts_are_the_default():
     from koopman_place.design import design_many
     plant = systems.vanderpol()
     jobs = [(np.array([1.0, 1.0]), 0), (0.96 * np.exp([0.2j, -0.2j]), 1)]
@@ -127,7 +127,9 @@ def test_two_starts_keep_the_better_validation_error_and_two_starts_are_the_defa
     for c1, c2 in zip(one, two):
         assert "pathwise_starts" not in c1.info
         errs = c2.info["pathwise_starts"]
-        assert len(errs) == 2 and list(errs)[0] == c1.info["init"]
+        # Three starts of three model families (D26) where the candidates hold them.
+        assert len(errs) == 3 and list(errs)[0] == c1.info["init"]
+        assert len({n.split(" x")[0] for n in errs}) == len(errs)
         # The first start trains as it does alone (a policy does not depend on its batch-mates).
         assert errs[c1.info["init"]] == pytest.approx(c1.info["best_validation_error"], rel=1e-10)
         assert c2.info["best_validation_error"] == min(errs.values())
