@@ -89,6 +89,20 @@ def bench_dmd_hot_path(rng):
           f"{t_ref * 1e3:8.3f} ms | speed-up {t_ref / t_ours:6.1f}x | max |eig diff| {diff:.2e}")
 
 
+def bench_dmd_kernel(rng):
+    """The training reward's compiled DMD kernel (D25) against the torch path, in the same run."""
+    from koopman_place.dmd import _hankel_dmd_eigvals_kernel, _hankel_dmd_eigvals_unsorted
+    for D in (2, 3):
+        Yt = torch.from_numpy(_runs(rng, 600, 200, D))
+        t_kernel = _median_time(lambda: _hankel_dmd_eigvals_kernel(Yt, 5, 2), 15)
+        t_torch = _median_time(lambda: _hankel_dmd_eigvals_unsorted(Yt, 5, 2), 15)
+        diff = _max_set_difference(_hankel_dmd_eigvals_kernel(Yt, 5, 2).numpy(),
+                                   _hankel_dmd_eigvals_unsorted(Yt, 5, 2).numpy())
+        print(f"reward DMD, 600 runs (T=200, D={D}, delay 5, rank 2): compiled kernel (D25) vs torch path")
+        print(f"  kernel {t_kernel * 1e3:8.3f} ms | torch path {t_torch * 1e3:8.3f} ms | "
+              f"speed-up {t_torch / t_kernel:5.2f}x | max |eig diff| {diff:.2e}")
+
+
 def bench_acker(rng):
     n, K = 1000, 2
     A = rng.standard_normal((n, K, K))
@@ -125,6 +139,7 @@ def main():
     rng = np.random.default_rng(0)
     bench_dmd_vs_pydmd(rng)
     bench_dmd_hot_path(rng)
+    bench_dmd_kernel(rng)
     bench_acker(rng)
 
 
