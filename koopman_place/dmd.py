@@ -68,8 +68,9 @@ def hankel_dmd_eigvals(Y, delay=5, rank=2):
     ``H2 H1^T``. The rank-``r`` left singular vectors ``U`` and ``S^2`` of
     ``H1`` are the leading eigenpairs of ``H1 H1^T`` (one batched ``eigh``),
     and ``Ahat = U^T (H2 H1^T) U S^-2`` since ``V = H1^T U S^-1``. Only
-    ``(D tau) x (D tau)`` matrices are decomposed, which is what makes this
-    the fast path of training (600 runs per epoch). Forming ``H1 H1^T``
+    ``(D tau) x (D tau)`` matrices are decomposed. The training reward runs
+    the same algorithm as generated C for all runs of an epoch (decision
+    D25 of the README), equal to this function to rounding. Forming ``H1 H1^T``
     squares the condition number, so the singular vectors carry an error of
     about ``eps (s_1 / s_r)^2`` instead of ``eps (s_1 / s_r)``: on every test
     case, noisy constant runs included, the eigenvalues still agree with
