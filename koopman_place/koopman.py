@@ -278,8 +278,8 @@ def _training_flags(res, check_error, won, options):
     won). ``"little_progress"``: the best validation error is less than
     ``options.warn_ratio`` times below the start's, or every improvement came
     in the first five validations before training stopped for patience.
-    ``"check_mismatch"``: the error on the
-    fresh check runs exceeds the best validation error by more than
+    ``"check_mismatch"``: the error on the fresh check runs
+    (:func:`check_errors`) exceeds the best validation error by more than
     ``options.warn_ratio``.
     """
     flags = []

@@ -156,6 +156,9 @@ def test_koopman_alone_equals_koopman_after_sn(tmp_path):
     ma, mb = _maes(a), _maes(b)
     assert set(mb) <= set(ma)
     assert all(ma[k] == mb[k] for k in mb)
+    # The records carry the design-time check and flags (D24).
+    for r in read_records(b):
+        assert r["check_error"] > 0 and r["flags"][:1] == ([r["flag"]] if r["flag"] else [])
 
 
 def test_failed_runs_are_recorded_and_retried_on_request(tmp_path, monkeypatch):
