@@ -5,6 +5,7 @@ import numbers
 
 import numpy as np
 
+from .dmd import DMD_KERNELS
 from .engine import TrainConfig
 from .identification import AutoencoderConfig
 
@@ -351,8 +352,8 @@ class DesignOptions:
                              f"got {self.data_integrator!r}")
         if self.score not in ("compiled", "torch"):
             raise ValueError(f"score must be 'compiled' or 'torch', got {self.score!r}")
-        if self.dmd_kernel not in ("compiled", "torch"):
-            raise ValueError(f"dmd_kernel must be 'compiled' or 'torch', got {self.dmd_kernel!r}")
+        if self.dmd_kernel not in DMD_KERNELS:
+            raise ValueError(f"dmd_kernel must be one of {DMD_KERNELS}, got {self.dmd_kernel!r}")
         if self.sn_kernel not in ("compiled", "numpy"):
             raise ValueError(f"sn_kernel must be 'compiled' or 'numpy', got {self.sn_kernel!r}")
         if self.progress is not None and not isinstance(self.progress, (bool, np.bool_)):
