@@ -492,6 +492,7 @@ def _result_info(res, seed, wall, n_jobs):
             "stop_epoch": res.stop_epoch, "stop_reason": res.stop_reason,
             "best_epoch": res.best_epoch, "n_skipped": res.n_skipped,
             "best_validation_error": res.best_validation_error}
+                          plateau_decays=options.pathwise_plateau_decays,
 
 
 def design_pathwise(plant, jobs, options, *, cache):

@@ -110,7 +110,15 @@ class DesignOptions:
         Adam moments and multiplies its learning rate by `pathwise_lr_decay`
         (decision D18 of the README). None (default): never.
     pathwise_lr_decay : float
-        Learning-rate factor of a backtrack, in (0, 1] (default 0.5).
+        Learning-rate factor of a backtrack and of a plateau decay, in (0, 1]
+        (default 0.5).
+    pathwise_plateau_decays : int
+        ``method="pathwise"``: a start that reaches `pathwise_patience` steps
+        without a validation improvement returns to its best parameters,
+        clears its Adam moments, multiplies its learning rate by
+        `pathwise_lr_decay` and goes on, at most this many times before a
+        plateau stops it (our choice: 2; 0, the first plateau stops it, was
+        the behaviour before decision D27 of the README).
     pathwise_lr_schedule : {"constant", "cosine"}
         ``method="pathwise"``: learning-rate schedule over `pathwise_steps`
         (default "constant"; D18).
@@ -231,6 +239,7 @@ class DesignOptions:
     pathwise_patience: int = 100
     pathwise_backtrack: object = None
     pathwise_lr_decay: float = 0.5
+    pathwise_plateau_decays: int = 2
     pathwise_lr_schedule: str = "constant"
     pathwise_clamp_gradient: str = "exact"
     pathwise_starts: int = 3
@@ -343,6 +352,8 @@ class DesignOptions:
             raise ValueError(f"warn_ratio must be above 1 (a factor between two errors), "
                              f"got {self.warn_ratio}")
         self.pathwise_starts = _check_int(self.pathwise_starts, "pathwise_starts", 1)
+        self.pathwise_plateau_decays = _check_int(self.pathwise_plateau_decays,
+                                                  "pathwise_plateau_decays", 0)
         if self.pathwise_clamp_gradient not in ("exact", "straight-through", "straight-through-all"):
             raise ValueError(f"pathwise_clamp_gradient must be 'exact', 'straight-through' or "
                              f"'straight-through-all', "

@@ -59,7 +59,14 @@ class PathwiseConfig:
         cleared and its learning rate is multiplied by `lr_decay` (the
         gradient step fell off a cliff of the loss). None: never.
     lr_decay : float
-        Factor in (0, 1] applied to a policy's learning rate at each backtrack.
+        Factor in (0, 1] applied to a policy's learning rate at each backtrack
+        and each plateau decay.
+    plateau_decays : int
+        A policy that reaches `patience` steps without a validation
+        improvement returns to its best parameters, clears its Adam moments,
+        multiplies its learning rate by `lr_decay` and goes on, at most this
+        many times; the next such plateau stops it. 0: the first plateau
+        stops it.
     lr_schedule : {"constant", "cosine"}
         "cosine" multiplies every learning rate by ``(1 + cos(pi s / max_steps)) / 2``
         at step ``s`` (from 1 at the start to 0 at `max_steps`).
@@ -85,17 +92,18 @@ class PathwiseConfig:
     matching: str = "nearest"
     backtrack: object = None
     lr_decay: float = 0.5
+    plateau_decays: int = 0
     lr_schedule: str = "constant"
     clamp_gradient: str = "exact"
     dmd: str = "compiled"
 
     def __post_init__(self):
         for name in ("max_steps", "batch_size", "T", "delay", "eval_every", "patience",
-                     "n_validation"):
+                     "n_validation", "plateau_decays"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
                 raise TypeError(f"{name} must be an int, got {type(v).__name__}")
-            if v < (0 if name in ("max_steps", "patience") else 1):
+            if v < (0 if name in ("max_steps", "patience", "plateau_decays") else 1):
                 raise ValueError(f"{name} must be positive, got {v}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"lr must be positive and finite, got {self.lr}")
@@ -184,6 +192,9 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
     best = [p.detach().clone() for p in params]
     best_err = np.full(P, np.inf)
     best_step = np.zeros(P, dtype=np.int64)
+    # Step since which a policy's patience counts: its best step, or its last plateau decay.
+    clock = np.zeros(P, dtype=np.int64)
+    decays_left = np.full(P, config.plateau_decays, dtype=np.int64)
     active = np.ones(P, dtype=bool)
     stop_step = np.zeros(P, dtype=np.int64)
     stop_reason = np.array(["max_epochs"] * P, dtype=object)
@@ -214,6 +225,7 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
         if improved.any():
             best_err[improved] = err[improved[idx]]
             best_step[improved] = step
+            clock[improved] = step
             mask = torch.from_numpy(improved)
             with torch.no_grad():
                 best[:] = [select_policies(mask, p, b) for b, p in zip(best, params)]
@@ -222,15 +234,26 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
             # A non-finite validation error is a cliff as well.
             back[idx] = ~(err <= config.backtrack * best_err[idx]) & np.isfinite(best_err[idx])
             if back.any():
-                mask = torch.from_numpy(back)
-                with torch.no_grad():
-                    for b, p in zip(best, params):
-                        p.copy_(select_policies(mask, b, p))
-                opt.m[back] = 0.0
-                opt.v[back] = 0.0
-                opt.steps[back] = 0.0
+                _restore(back)
                 lr[back] *= config.lr_decay
-        return active & (step - best_step >= config.patience) & (step > 0)
+        stale = active & (step - clock >= config.patience) & (step > 0)
+        decay = stale & (decays_left > 0)
+        if decay.any():
+            _restore(decay)
+            lr[decay] *= config.lr_decay
+            decays_left[decay] -= 1
+            clock[decay] = step
+        return stale & ~decay
+
+    def _restore(which):
+        # Back to the best parameters, with fresh Adam moments.
+        mask = torch.from_numpy(which)
+        with torch.no_grad():
+            for b, p in zip(best, params):
+                p.copy_(select_policies(mask, b, p))
+        opt.m[which] = 0.0
+        opt.v[which] = 0.0
+        opt.steps[which] = 0.0
 
     validate(0)
     step = 0

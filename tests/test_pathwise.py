@@ -401,6 +401,44 @@ def test_backtrack_options_are_checked_and_reach_the_trainer():
     assert _pathwise_config(DesignOptions(pathwise_backtrack=None)).backtrack is None
 
 
+def test_plateau_decay_restores_the_best_parameters_lowers_the_rate_and_then_stops():
+    plant = systems.vanderpol()
+    poles = 0.96 * np.exp([0.2j, -0.2j])
+    make = lambda: koopman_policy_from_sl(plant, poles, seed=0, n_sequences=20, T=100)
+    start = {k: v.detach().clone() for k, v in make().params.items()}
+    # No validation counts as an improvement (min_delta), so every `patience` steps is a plateau.
+    cfg = dict(max_steps=20, eval_every=1, lr=1e-2, patience=3, min_delta=1.0)
+    r0 = train_pathwise(plant, make(), poles, [2], _small_config(**cfg))[0]
+    assert (r0.stop_epoch, r0.stop_reason) == (3, "patience")
+
+    seen = {}
+    policy = make()
+
+    def record(info):
+        seen[info["step"]] = {k: v.detach().clone() for k, v in policy.params.items()}
+
+    r = train_pathwise(plant, policy, poles, [2],
+                       _small_config(plateau_decays=2, lr_decay=0.5, **cfg), callback=record)[0]
+    # Two decays (steps 3 and 6), then the third plateau stops it.
+    assert (r.stop_epoch, r.stop_reason, r.best_epoch) == (9, "patience", 0)
+    np.testing.assert_array_equal(r.history["lr"], np.repeat([1e-2, 5e-3, 2.5e-3], 3))
+    for step in (3, 6):   # each decay puts the policy back at its best (here: its start)
+        for k in start:
+            torch.testing.assert_close(seen[step][k], start[k], rtol=0, atol=0)
+    assert any(not torch.equal(seen[2][k], start[k]) for k in start)
+    # Before the first plateau the two runs are the same steps.
+    np.testing.assert_array_equal(r.history["mean_reward"][:3], r0.history["mean_reward"])
+    with pytest.raises(ValueError, match="plateau_decays"):
+        PathwiseConfig(plateau_decays=-1)
+    with pytest.raises(TypeError, match="plateau_decays"):
+        PathwiseConfig(plateau_decays=1.5)
+    from koopman_place.koopman import _pathwise_config
+    from koopman_place.options import DesignOptions
+    with pytest.raises(ValueError, match="pathwise_plateau_decays"):
+        DesignOptions(pathwise_plateau_decays=-2)
+    assert _pathwise_config(DesignOptions(pathwise_plateau_decays=4)).plateau_decays == 4
+
+
 def test_cosine_schedule_follows_the_formula_and_changes_the_steps():
     plant = systems.vanderpol()
     poles = 0.96 * np.exp([0.2j, -0.2j])
