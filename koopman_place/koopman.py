@@ -280,7 +280,10 @@ def _training_flags(res, check_error, won, options):
     in the first five validations before training stopped for patience.
     ``"check_mismatch"``: the error on the fresh check runs
     (:func:`check_errors`) exceeds the best validation error by more than
-    ``options.warn_ratio``.
+    ``options.warn_ratio``. ``"not_converged"``: training reached
+    ``options.max_epochs`` with its best validation error less than
+    ``options.patience`` epochs old, so it was still improving (decision D28;
+    a restart, whose budget is at most `patience` epochs, is not flagged so).
     """
     flags = []
     if res.stop_reason == "interrupted":
@@ -297,6 +300,13 @@ def _training_flags(res, check_error, won, options):
             flags.append(("little_progress", f"end-to-end training took the validation error "
                                              f"only from {start:.4g} to {best:.4g}"
                                              + (f", all by epoch {res.best_epoch}" if early else "")))
+    # Only the design's own cap: a restart's shorter budget (at most `patience`) is by design.
+    if (res.stop_reason == "max_epochs" and res.best_epoch > 0
+            and res.stop_epoch >= options.max_epochs
+            and res.stop_epoch - res.best_epoch < options.patience):
+        flags.append(("not_converged", f"training reached max_epochs ({res.stop_epoch}) still "
+                                       f"improving (best validation error {best:.4g} at epoch "
+                                       f"{res.best_epoch}); more epochs may lower the error"))
     if check_error is not None and check_error > ratio * best:
         flags.append(("check_mismatch", f"its error on fresh check runs, {check_error:.4g}, "
                                         f"is more than {ratio:g}x its validation error {best:.4g}"))
@@ -482,6 +492,7 @@ def _pathwise_config(options):
                           patience=options.pathwise_patience, n_validation=options.n_validation,
                           matching=options.matching, backtrack=options.pathwise_backtrack,
                           lr_decay=options.pathwise_lr_decay,
+                          plateau_decays=options.pathwise_plateau_decays,
                           lr_schedule=options.pathwise_lr_schedule,
                           clamp_gradient=options.pathwise_clamp_gradient,
                           dmd=options.dmd_kernel)
@@ -492,7 +503,6 @@ def _result_info(res, seed, wall, n_jobs):
             "stop_epoch": res.stop_epoch, "stop_reason": res.stop_reason,
             "best_epoch": res.best_epoch, "n_skipped": res.n_skipped,
             "best_validation_error": res.best_validation_error}
-                          plateau_decays=options.pathwise_plateau_decays,
 
 
 def design_pathwise(plant, jobs, options, *, cache):

@@ -1,4 +1,5 @@
-"""Warnings a trained design earns (decision D24): no progress, little progress, a check mismatch."""
+"""Warnings a trained design earns (decisions D24, D28): no progress, little progress, a check
+mismatch, training cut by its epoch cap."""
 
 import warnings
 
@@ -27,18 +28,24 @@ def _result(start, best, best_epoch, stop_epoch=5000, stop_reason="patience"):
     (0.02, 0.015, 3000, 0.016, "patience", ["little_progress"]),      # less than 2x
     (0.02, 0.002, 40, 0.002, "patience", ["little_progress"]),        # all by the 2nd validation
     (0.02, 0.002, 40, 0.002, "max_epochs", []),                       # short training: not a stall
+    (0.02, 0.002, 4500, 0.002, "max_epochs", ["not_converged"]),      # cap hit, best 500 epochs old
+    (0.02, 0.002, 2900, 0.002, "max_epochs", []),                     # best older than the patience
     (0.02, 0.002, 3000, 0.0041, "patience", ["check_mismatch"]),      # fresh runs > 2x validation
     (0.02, 0.02, 0, 0.05, "patience", ["no_progress", "check_mismatch"]),
     (0.02, 0.02, 0, 0.05, "interrupted", []),
 ])
 def test_flag_rules(start, best, best_epoch, check, stop, expected):
-    opts = DesignOptions(eval_every=20)
+    opts = DesignOptions(eval_every=20, max_epochs=5000)
     flags = _training_flags(_result(start, best, best_epoch, stop_reason=stop), check, False, opts)
     assert [f for f, _ in flags] == expected
     # A probe that won is progress by itself; the ratio is an option.
     if expected[:1] == ["no_progress"]:
         assert "no_progress" not in [f for f, _ in _training_flags(
             _result(start, best, best_epoch), check, True, opts)]
+    if expected == ["not_converged"]:
+        # A restart's own cap (at most `patience` epochs) is not the design's budget.
+        restart = _result(start, best, 1500, stop_epoch=2000, stop_reason="max_epochs")
+        assert _training_flags(restart, check, False, opts) == []
     loose = _training_flags(_result(start, best, best_epoch, stop_reason=stop), check, False,
                             DesignOptions(eval_every=20, warn_ratio=1.2))
     if "little_progress" in expected and best_epoch > 100:
