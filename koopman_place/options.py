@@ -8,6 +8,7 @@ import numpy as np
 from .dmd import DMD_KERNELS
 from .engine import TrainConfig
 from .identification import AutoencoderConfig
+from .pathwise import CLAMP_GRADIENTS
 
 __all__ = ["DesignOptions"]
 
@@ -354,9 +355,8 @@ class DesignOptions:
         self.pathwise_starts = _check_int(self.pathwise_starts, "pathwise_starts", 1)
         self.pathwise_plateau_decays = _check_int(self.pathwise_plateau_decays,
                                                   "pathwise_plateau_decays", 0)
-        if self.pathwise_clamp_gradient not in ("exact", "straight-through", "straight-through-all"):
-            raise ValueError(f"pathwise_clamp_gradient must be 'exact', 'straight-through' or "
-                             f"'straight-through-all', "
+        if self.pathwise_clamp_gradient not in CLAMP_GRADIENTS:
+            raise ValueError(f"pathwise_clamp_gradient must be one of {CLAMP_GRADIENTS}, "
                              f"got {self.pathwise_clamp_gradient!r}")
         if self.data_integrator not in ("fast", "cvodes"):
             raise ValueError(f"data_integrator must be 'fast' or 'cvodes', "
