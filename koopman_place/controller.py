@@ -13,6 +13,7 @@ from .acker import acker_np
 from .diagnostics import degenerate_runs
 from .dmd import MATCHINGS, eigenvalue_error, hankel_dmd_eigvals
 from .engine import closed_loop_runs, evaluate_policies
+from .identification import DATA_INTEGRATORS
 from .options import DesignOptions
 from .place import place
 from .policies import policy_from_state
@@ -146,8 +147,8 @@ class PolePlacementController:
 
     @staticmethod
     def _check_integrator(integrator):
-        if not isinstance(integrator, str) or integrator not in ("fast", "cvodes"):
-            raise ValueError(f"integrator must be 'fast' or 'cvodes', got {integrator!r}")
+        if not isinstance(integrator, str) or integrator not in DATA_INTEGRATORS:
+            raise ValueError(f"integrator must be one of {DATA_INTEGRATORS}, got {integrator!r}")
         return integrator
 
     @staticmethod

@@ -41,6 +41,9 @@ __all__ = ["TrainConfig", "TrainResult", "train_policy_gradient",
            "policy_gradient_loss", "closed_loop_runs", "evaluate_policies", "run_rngs",
            "default_sigma"]
 
+# Where the REINFORCE gradient is computed (TrainConfig.score, DesignOptions.score).
+SCORES = ("compiled", "torch")
+
 
 def default_sigma(plant):
     """Exploration std of the paper: ``sigma^2`` = half the width of the control bound."""
@@ -128,8 +131,8 @@ class TrainConfig:
     def __post_init__(self):
         if not isinstance(self.matching, str) or self.matching not in MATCHINGS:
             raise ValueError(f"matching must be one of {MATCHINGS}, got {self.matching!r}")
-        if not isinstance(self.score, str) or self.score not in ("compiled", "torch"):
-            raise ValueError(f"score must be 'compiled' or 'torch', got {self.score!r}")
+        if not isinstance(self.score, str) or self.score not in SCORES:
+            raise ValueError(f"score must be one of {SCORES}, got {self.score!r}")
         if not isinstance(self.dmd, str) or self.dmd not in DMD_KERNELS:
             raise ValueError(f"dmd must be one of {DMD_KERNELS}, got {self.dmd!r}")
         for name in ("max_epochs", "batch_size", "T", "delay", "eval_every", "patience",

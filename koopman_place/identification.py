@@ -20,6 +20,12 @@ from ._sn_solvers import _train_adam, _train_adam_autograd, _train_adam_segments
 __all__ = ["fit_linear_model", "AutoencoderConfig", "AutoencoderFit", "fit_koopman_autoencoder",
            "identification_data", "identify_sn"]
 
+# Where an SN fit's training runs (AutoencoderConfig.kernel, DesignOptions.sn_kernel).
+SN_KERNELS = ("compiled", "numpy")
+# How identification data are simulated (identification_data, DesignOptions.data_integrator,
+# a controller's simulate).
+DATA_INTEGRATORS = ("fast", "cvodes")
+
 
 def _check_data(Y, U):
     Y = as_float_array(Y, "Y")
@@ -216,8 +222,8 @@ class AutoencoderConfig:
             raise ValueError(f"AutoencoderConfig.weights must be finite, >= 0 and not all 0, "
                              f"got {weights!r}")
         self.weights = weights
-        if self.kernel not in ("compiled", "numpy"):
-            raise ValueError(f"AutoencoderConfig.kernel must be 'compiled' or 'numpy', got {self.kernel!r}")
+        if self.kernel not in SN_KERNELS:
+            raise ValueError(f"AutoencoderConfig.kernel must be one of {SN_KERNELS}, got {self.kernel!r}")
         if self.solver not in _SOLVERS:
             raise ValueError(f"AutoencoderConfig.solver must be one of {_SOLVERS}, got {self.solver!r}")
 
@@ -404,8 +410,8 @@ def identification_data(plant, seeds, n_sequences=100, T=200, integrator="fast")
     >>> Y.shape, U.shape
     ((2, 3, 20, 2), (2, 3, 19, 1))
     """
-    if integrator not in ("fast", "cvodes"):
-        raise ValueError(f"integrator must be 'fast' or 'cvodes', got {integrator!r}")
+    if integrator not in DATA_INTEGRATORS:
+        raise ValueError(f"integrator must be one of {DATA_INTEGRATORS}, got {integrator!r}")
     if integrator == "cvodes":
         data = [plant.random_control_data(n_sequences, T, seed=s) for s in seeds]
         return np.stack([d[0] for d in data]), np.stack([d[1] for d in data])

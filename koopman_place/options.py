@@ -6,8 +6,8 @@ import numbers
 import numpy as np
 
 from .dmd import DMD_KERNELS
-from .engine import TrainConfig
-from .identification import AutoencoderConfig
+from .engine import SCORES, TrainConfig
+from .identification import DATA_INTEGRATORS, SN_KERNELS, AutoencoderConfig
 from .pathwise import CLAMP_GRADIENTS
 
 __all__ = ["DesignOptions"]
@@ -358,15 +358,15 @@ class DesignOptions:
         if self.pathwise_clamp_gradient not in CLAMP_GRADIENTS:
             raise ValueError(f"pathwise_clamp_gradient must be one of {CLAMP_GRADIENTS}, "
                              f"got {self.pathwise_clamp_gradient!r}")
-        if self.data_integrator not in ("fast", "cvodes"):
-            raise ValueError(f"data_integrator must be 'fast' or 'cvodes', "
+        if self.data_integrator not in DATA_INTEGRATORS:
+            raise ValueError(f"data_integrator must be one of {DATA_INTEGRATORS}, "
                              f"got {self.data_integrator!r}")
-        if self.score not in ("compiled", "torch"):
-            raise ValueError(f"score must be 'compiled' or 'torch', got {self.score!r}")
+        if self.score not in SCORES:
+            raise ValueError(f"score must be one of {SCORES}, got {self.score!r}")
         if self.dmd_kernel not in DMD_KERNELS:
             raise ValueError(f"dmd_kernel must be one of {DMD_KERNELS}, got {self.dmd_kernel!r}")
-        if self.sn_kernel not in ("compiled", "numpy"):
-            raise ValueError(f"sn_kernel must be 'compiled' or 'numpy', got {self.sn_kernel!r}")
+        if self.sn_kernel not in SN_KERNELS:
+            raise ValueError(f"sn_kernel must be one of {SN_KERNELS}, got {self.sn_kernel!r}")
         if self.progress is not None and not isinstance(self.progress, (bool, np.bool_)):
             raise TypeError(f"progress must be a bool or None, got {type(self.progress).__name__}")
         if self.callback is not None and not callable(self.callback):
