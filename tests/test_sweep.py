@@ -124,6 +124,13 @@ def test_small_sweep_stores_everything_and_resumes(tmp_path):
     assert r["sn_fit_reused"] is True
     assert r["training"]["stop_reason"] in ("patience", "max_epochs")
     assert "validation_curve" in r["training"] and "stop_epoch" in r["training"]
+    # The best validation error of each of its side-by-side starts (D23), and its restarts;
+    # the kept start is the one of lowest error.
+    starts = r["training"]["starts"]
+    assert len(starts) == 2 and r["training"]["restarts"] in (0, 1)
+    if r["training"]["restarts"] == 0:
+        assert min(starts.values()) == r["training"]["best_validation_error"]
+        assert r["init"] == min(starts, key=starts.get)
     assert set(r["versions"]) >= {"python", "torch", "casadi", "numpy", "koopman_place"}
     assert r["git_commit"]
     assert r["config"]["evaluation"]["seed"] == 10_000
