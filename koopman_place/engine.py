@@ -17,6 +17,7 @@ are kept and a policy stops after ``patience`` epochs without improvement.
 
 import dataclasses
 import math
+import numbers
 import sys
 import time
 import warnings
@@ -109,6 +110,14 @@ class TrainConfig:
         by the compiled kernel (default; the same algorithm, equal to
         rounding) or by the torch path of
         :func:`~koopman_place.dmd.hankel_dmd_eigvals`.
+    backtrack : float or None
+        Decision D29 of the README (paper: None, no backtrack). A policy that
+        has improved on its start at least once and whose validation error
+        then exceeds `backtrack` times its best goes back to its best
+        parameters, with fresh Adam moments and its learning rate times
+        `lr_decay`; the stopping rule (`patience`) is unchanged.
+    lr_decay : float
+        Factor on a policy's learning rate at each backtrack, in (0, 1].
     """
 
     max_epochs: int = 10_000
@@ -127,6 +136,8 @@ class TrainConfig:
     matching: str = "nearest"
     score: str = "compiled"
     dmd: str = "compiled"
+    backtrack: object = None
+    lr_decay: float = 0.5
 
     def __post_init__(self):
         if not isinstance(self.matching, str) or self.matching not in MATCHINGS:
@@ -150,6 +161,16 @@ class TrainConfig:
             raise ValueError(f"lr must be positive and finite, got {self.lr}")
         if self.T <= self.delay:
             raise ValueError(f"T ({self.T}) must exceed delay ({self.delay})")
+        if self.backtrack is not None:
+            if isinstance(self.backtrack, bool) or not isinstance(self.backtrack, numbers.Real):
+                raise TypeError(f"backtrack must be a number or None, got "
+                                f"{type(self.backtrack).__name__}")
+            if not (self.backtrack > 1 and math.isfinite(self.backtrack)):
+                raise ValueError(f"backtrack must be a finite factor above 1, got {self.backtrack}")
+        if isinstance(self.lr_decay, bool) or not isinstance(self.lr_decay, numbers.Real):
+            raise TypeError(f"lr_decay must be a number, got {type(self.lr_decay).__name__}")
+        if not (0 < self.lr_decay <= 1):
+            raise ValueError(f"lr_decay must lie in (0, 1], got {self.lr_decay}")
         if self.progress is not None and not isinstance(self.progress, (bool, np.bool_)):
             raise TypeError(f"progress must be None, True or False, got "
                             f"{type(self.progress).__name__}")
@@ -550,6 +571,10 @@ class _TrainState:
 
         self.params = list(policy.params.values())
         self.opt = BatchedAdam(self.params, lr=config.lr)
+        # One learning rate per policy (a column, so Adam's update broadcasts it), lowered by
+        # backtracks (D29); a column of one value gives the scalar rate's steps bit for bit.
+        self.opt.lr = np.full((P, 1), float(config.lr))
+        self.backtrack_epochs = [[] for _ in range(P)]
         self.best = [p.detach().clone() for p in self.params]
         self.best_err = np.full(P, np.inf)
         self.best_epoch = np.zeros(P, dtype=np.int64)
@@ -662,10 +687,30 @@ class _TrainState:
             with torch.no_grad():
                 # One list assignment, so an interrupt never leaves a half-updated best.
                 self.best[:] = [select_policies(mask, p, b) for b, p in zip(self.best, self.params)]
+        if cfg.backtrack is not None:
+            back = np.zeros(self.P, dtype=bool)
+            # Only after an improvement: a start's first moves may cross worse ground. A
+            # non-finite validation error is a cliff as well.
+            back[idx] = (~(err <= cfg.backtrack * self.best_err[idx]) & (self.best_epoch[idx] > 0))
+            if back.any():
+                self._restore(back)
+                self.opt.lr[back] *= cfg.lr_decay
+                for p in np.flatnonzero(back):
+                    self.backtrack_epochs[p].append(epoch)
         stale = self.active & (epoch - self.best_epoch >= cfg.patience) & (epoch > 0)
         self.stop_reason[stale] = "patience"
         self.stop_epoch[stale] = epoch
         self.active &= ~stale
+
+    def _restore(self, which):
+        """Policies `which` (bool, (P,)) back to their best parameters, with fresh Adam moments."""
+        mask = torch.from_numpy(which)
+        with torch.no_grad():
+            for b, p in zip(self.best, self.params):
+                p.copy_(select_policies(mask, b, p))
+        self.opt.m[which] = 0.0
+        self.opt.v[which] = 0.0
+        self.opt.steps[which] = 0.0
 
     def stop_active(self, reason):
         self.stop_reason[self.active] = reason
@@ -691,7 +736,8 @@ class _TrainState:
                          "mean_reward": self.hist_reward[p, :n].copy(),
                          "wall_time": self.hist_time[:n].copy(),
                          "validation_epoch": self.val_epoch[:k][checks].copy(),
-                         "validation_error": self.val_error[p, :k][checks].copy()}))
+                         "validation_error": self.val_error[p, :k][checks].copy(),
+                         "backtrack_epoch": np.array(self.backtrack_epochs[p], dtype=np.int64)}))
         return out
 
 

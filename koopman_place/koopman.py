@@ -148,7 +148,9 @@ def initial_policy(plant, jobs, options, cache, extra=None):
 
 def _train(plant, policy, jobs, options):
     seeds = [s for _, s in jobs]
-    return train_policy_gradient(plant, policy, policy.poles, seeds, options.train_config(),
+    # The backtrack (D29) is the proposed method's; the RL baseline trains as the paper.
+    config = dataclasses.replace(options.train_config(), backtrack=options.backtrack)
+    return train_policy_gradient(plant, policy, policy.poles, seeds, config,
                                  callback=options.callback)
 
 
@@ -418,6 +420,7 @@ def design_koopman(plant, jobs, options, *, cache):
                 "init_selection": report[j].get("selection", {}),
                 "restarts": restarts[j], "epochs_trained": epochs_trained[j],
                 "engine_epochs": engine_epochs[j],
+                "backtrack_epochs": [int(e) for e in res.history.get("backtrack_epoch", ())],
                 "tried_starts": list(report[j].get("tried", []))}
         if len(starts[j]) > 1:
             info["starts"] = starts[j]

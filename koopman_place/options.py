@@ -149,6 +149,13 @@ class DesignOptions:
         further model families (D16), on the same runs; the lowest best
         validation error is kept (decision D23 of the README; our choice: 2;
         1 trains the chosen start alone).
+    backtrack : float or None
+        ``method="koopman"``: a REINFORCE start that has improved on its
+        start and whose validation error then exceeds this factor times its
+        best returns to its best parameters with fresh Adam moments and half
+        its learning rate (decision D29 of the README; our choice: 10, an
+        order of magnitude; None is the paper's training). The RL baseline
+        keeps the paper's training.
     sn_restarts : int
         SN fits per seed for the proposed methods' start (decision D21 of the
         README): the first is the paper's single fit, the others start from
@@ -251,6 +258,7 @@ class DesignOptions:
     dmd_kernel: str = "compiled"
     sn_restarts: int = 3
     starts: int = 2
+    backtrack: object = 10.0
     check_runs: int = 50
     warn_ratio: float = 2.0
     progress: object = None
@@ -348,6 +356,10 @@ class DesignOptions:
         if self.pathwise_lr_schedule not in ("constant", "cosine"):
             raise ValueError(f"pathwise_lr_schedule must be 'constant' or 'cosine', "
                              f"got {self.pathwise_lr_schedule!r}")
+        if self.backtrack is not None:
+            self.backtrack = _check_real(self.backtrack, "backtrack")
+            if self.backtrack <= 1:
+                raise ValueError(f"backtrack must be a factor above 1 or None, got {self.backtrack}")
         self.warn_ratio = _check_real(self.warn_ratio, "warn_ratio")
         if self.warn_ratio <= 1:
             raise ValueError(f"warn_ratio must be above 1 (a factor between two errors), "

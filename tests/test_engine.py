@@ -171,6 +171,56 @@ def test_patience_stops_early():
     assert res.stop_epoch - res.best_epoch >= 10
 
 
+def test_backtrack_returns_to_the_best_with_half_the_rate_only_after_an_improvement():
+    """D29: with a backtrack factor just above 1 every validation worse than the best, after
+    a first improvement, sends the policy back to its best parameters with fresh Adam moments
+    and half its rate; before that improvement, and without a backtrack, it is the paper's run."""
+    plant = systems.vanderpol()
+    cfg = dict(max_epochs=60, patience=100, lr=2e-2, **SMALL)
+    r0 = train_policy_gradient(plant, _koopman_policy(1), VDP_POLES, [1], TrainConfig(**cfg))[0]
+    assert r0.history["backtrack_epoch"].size == 0
+    policy = _koopman_policy(1)
+    seen = {}
+
+    def record(info):
+        seen[info["epoch"]] = {k: v.detach().clone() for k, v in policy.params.items()}
+
+    r = train_policy_gradient(plant, policy, VDP_POLES, [1],
+                              TrainConfig(backtrack=1.0 + 1e-9, **cfg), callback=record)[0]
+    back = r.history["backtrack_epoch"]
+    ve, vep = r.history["validation_error"], r.history["validation_epoch"]
+    first_gain = vep[np.argmax(ve < ve[0])]
+    assert back.size > 0 and back.min() > first_gain > 0
+    # Identical to the paper's run up to the first backtrack.
+    n = int(back[0])
+    np.testing.assert_array_equal(r.history["mean_reward"][:n], r0.history["mean_reward"][:n])
+    for e in back:
+        # Back at the best parameters so far: those of the last improving validation before e.
+        prev = vep[(vep < e)]
+        best_at = prev[np.argmin(ve[:len(prev)])]
+        for k in seen[e]:
+            torch.testing.assert_close(seen[e][k], seen[int(best_at)][k], rtol=0, atol=0)
+    # The step after the first backtrack is a fresh Adam step at half the rate (at most lr/2
+    # per element, nearly that where the gradient is far above eps).
+    step = np.concatenate([(seen[n + 1][k] - seen[n][k]).numpy().ravel() for k in seen[n]])
+    assert np.abs(step).max() <= 1e-2 * (1 + 1e-12)
+    np.testing.assert_allclose(np.abs(step).max(), 1e-2, rtol=1e-6)
+    assert r.best_validation_error == ve.min()
+    for bad, err in ((dict(backtrack=1.0), ValueError), (dict(backtrack="10"), TypeError),
+                     (dict(backtrack=np.inf), ValueError), (dict(lr_decay=0.0), ValueError),
+                     (dict(lr_decay=None), TypeError)):
+        with pytest.raises(err, match=next(iter(bad))):
+            TrainConfig(**bad)
+    from koopman_place.options import DesignOptions
+    # The RL baseline trains with options.train_config(): the paper's, without a backtrack.
+    assert DesignOptions().train_config().backtrack is None
+    with pytest.raises(ValueError, match="backtrack"):
+        DesignOptions(backtrack=0.5)
+    with pytest.raises(TypeError, match="backtrack"):
+        DesignOptions(backtrack="x")
+    assert DesignOptions().backtrack == 10.0 and DesignOptions(backtrack=None).backtrack is None
+
+
 class _NaNGrad(torch.autograd.Function):
     """Zero in the forward pass; NaN gradient for the rows where `poison` is NaN."""
 

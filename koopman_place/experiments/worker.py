@@ -52,7 +52,7 @@ def _training_summary(ctrl, n_points=50):
     info, h = ctrl.info, ctrl.history
     keys = ("stop_epoch", "stop_reason", "best_epoch", "n_skipped", "best_validation_error",
             "sn_best_epoch", "sn_validation_loss", "sn_wall_time", "batch_wall_time",
-            "starts", "restarts")
+            "starts", "restarts", "backtrack_epochs")
     out = {k: info[k] for k in keys if k in info}
     if len(h.get("validation_error", ())):
         ve, vep = np.asarray(h["validation_error"]), np.asarray(h["validation_epoch"])
