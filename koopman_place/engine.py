@@ -693,7 +693,7 @@ class _TrainState:
             # non-finite validation error is a cliff as well.
             back[idx] = (~(err <= cfg.backtrack * self.best_err[idx]) & (self.best_epoch[idx] > 0))
             if back.any():
-                self._restore(back)
+                self.opt.restore(back, self.best)
                 self.opt.lr[back] *= cfg.lr_decay
                 for p in np.flatnonzero(back):
                     self.backtrack_epochs[p].append(epoch)
@@ -701,16 +701,6 @@ class _TrainState:
         self.stop_reason[stale] = "patience"
         self.stop_epoch[stale] = epoch
         self.active &= ~stale
-
-    def _restore(self, which):
-        """Policies `which` (bool, (P,)) back to their best parameters, with fresh Adam moments."""
-        mask = torch.from_numpy(which)
-        with torch.no_grad():
-            for b, p in zip(self.best, self.params):
-                p.copy_(select_policies(mask, b, p))
-        self.opt.m[which] = 0.0
-        self.opt.v[which] = 0.0
-        self.opt.steps[which] = 0.0
 
     def stop_active(self, reason):
         self.stop_reason[self.active] = reason

@@ -111,6 +111,17 @@ class BatchedAdam:
         for p in self.params:
             p.grad = None
 
+    @torch.no_grad()
+    def restore(self, which, best):
+        """Policies `which` (bool, shape (P,)) back to `best` (one tensor per parameter), with
+        fresh moments and step counts: a backtrack or a plateau decay."""
+        mask = torch.from_numpy(np.asarray(which, dtype=bool))
+        for b, p in zip(best, self.params):
+            p.copy_(select_policies(mask, b, p))
+        self.m[which] = 0.0
+        self.v[which] = 0.0
+        self.steps[which] = 0.0
+
 
 def select_policies(mask, a, b):
     """Per policy (the leading dimension), `a` where `mask` is True and `b` elsewhere.

@@ -247,13 +247,7 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
 
     def _restore(which):
         # Back to the best parameters, with fresh Adam moments.
-        mask = torch.from_numpy(which)
-        with torch.no_grad():
-            for b, p in zip(best, params):
-                p.copy_(select_policies(mask, b, p))
-        opt.m[which] = 0.0
-        opt.v[which] = 0.0
-        opt.steps[which] = 0.0
+        opt.restore(which, best)
 
     validate(0)
     step = 0
