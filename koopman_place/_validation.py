@@ -1,12 +1,14 @@
 """Argument checks shared by the whole package: pole sets, float arrays and integers."""
 
+import math
 import numbers
 import warnings
 
 import numpy as np
 
 __all__ = ["check_poles", "check_pole_batch", "poly_from_poles", "complete_pole_set",
-           "as_float_array", "as_positive_int", "as_seed", "warn_unstable", "POLE_RTOL"]
+           "as_float_array", "as_positive_int", "as_seed", "check_factor", "warn_unstable",
+           "POLE_RTOL"]
 
 #: Largest seed numpy and torch both accept.
 MAX_SEED = 2**63 - 1
@@ -388,6 +390,28 @@ def _poly_from_canonical(p):
         c = coeffs[..., :deg + 1].copy()
         coeffs[..., 1:deg + 2] -= p[..., -1, None].real * c
     return coeffs
+
+
+def check_factor(value, name, low, high=None, low_open=False):
+    """`value` as a finite float in ``[low, high]`` (``(low, high]`` with `low_open`; no upper
+    bound when `high` is None), else a TypeError or ValueError naming `name`.
+
+    The one check of the backtrack factors and learning-rate decays of the
+    trainers and of :class:`~koopman_place.DesignOptions`.
+
+    Examples
+    --------
+    >>> check_factor(10, "backtrack", 1, low_open=True)
+    10.0
+    """
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
+    v = float(value)
+    if not (math.isfinite(v) and (v > low if low_open else v >= low)
+            and (high is None or v <= high)):
+        interval = f"{'(' if low_open else '['}{low:g}, " + ("inf)" if high is None else f"{high:g}]")
+        raise ValueError(f"{name} must be finite and in {interval}, got {value}")
+    return v
 
 
 def as_seed(seed, name="seed"):

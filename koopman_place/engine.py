@@ -17,7 +17,6 @@ are kept and a policy stops after ``patience`` epochs without improvement.
 
 import dataclasses
 import math
-import numbers
 import sys
 import time
 import warnings
@@ -25,7 +24,7 @@ import warnings
 import numpy as np
 import torch
 
-from ._validation import check_pole_batch
+from ._validation import check_factor, check_pole_batch
 from .dmd import (
     DMD_KERNELS,
     MATCHINGS,
@@ -162,15 +161,8 @@ class TrainConfig:
         if self.T <= self.delay:
             raise ValueError(f"T ({self.T}) must exceed delay ({self.delay})")
         if self.backtrack is not None:
-            if isinstance(self.backtrack, bool) or not isinstance(self.backtrack, numbers.Real):
-                raise TypeError(f"backtrack must be a number or None, got "
-                                f"{type(self.backtrack).__name__}")
-            if not (self.backtrack > 1 and math.isfinite(self.backtrack)):
-                raise ValueError(f"backtrack must be a finite factor above 1, got {self.backtrack}")
-        if isinstance(self.lr_decay, bool) or not isinstance(self.lr_decay, numbers.Real):
-            raise TypeError(f"lr_decay must be a number, got {type(self.lr_decay).__name__}")
-        if not (0 < self.lr_decay <= 1):
-            raise ValueError(f"lr_decay must lie in (0, 1], got {self.lr_decay}")
+            check_factor(self.backtrack, "backtrack", 1, low_open=True)
+        check_factor(self.lr_decay, "lr_decay", 0, 1, low_open=True)
         if self.progress is not None and not isinstance(self.progress, (bool, np.bool_)):
             raise TypeError(f"progress must be None, True or False, got "
                             f"{type(self.progress).__name__}")

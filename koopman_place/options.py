@@ -5,6 +5,7 @@ import numbers
 
 import numpy as np
 
+from ._validation import check_factor
 from .dmd import DMD_KERNELS
 from .engine import SCORES, TrainConfig
 from .identification import DATA_INTEGRATORS, SN_KERNELS, AutoencoderConfig
@@ -345,21 +346,16 @@ class DesignOptions:
                                         f"got {v!r}") from None
                     if not np.all(np.isfinite(a)):
                         raise ValueError(f"operating_point {part} must be finite, got {v!r}")
+        # Ratios to the best validation error, and learning-rate factors.
         if self.pathwise_backtrack is not None:
-            self.pathwise_backtrack = _check_real(self.pathwise_backtrack, "pathwise_backtrack")
-            if self.pathwise_backtrack < 1:
-                raise ValueError(f"pathwise_backtrack must be at least 1 (a ratio to the best "
-                                 f"validation error) or None, got {self.pathwise_backtrack}")
-        self.pathwise_lr_decay = _check_real(self.pathwise_lr_decay, "pathwise_lr_decay")
-        if not 0 < self.pathwise_lr_decay <= 1:
-            raise ValueError(f"pathwise_lr_decay must lie in (0, 1], got {self.pathwise_lr_decay}")
+            self.pathwise_backtrack = check_factor(self.pathwise_backtrack, "pathwise_backtrack", 1)
+        self.pathwise_lr_decay = check_factor(self.pathwise_lr_decay, "pathwise_lr_decay", 0, 1,
+                                              low_open=True)
         if self.pathwise_lr_schedule not in ("constant", "cosine"):
             raise ValueError(f"pathwise_lr_schedule must be 'constant' or 'cosine', "
                              f"got {self.pathwise_lr_schedule!r}")
         if self.backtrack is not None:
-            self.backtrack = _check_real(self.backtrack, "backtrack")
-            if self.backtrack <= 1:
-                raise ValueError(f"backtrack must be a factor above 1 or None, got {self.backtrack}")
+            self.backtrack = check_factor(self.backtrack, "backtrack", 1, low_open=True)
         self.warn_ratio = _check_real(self.warn_ratio, "warn_ratio")
         if self.warn_ratio <= 1:
             raise ValueError(f"warn_ratio must be above 1 (a factor between two errors), "

@@ -18,7 +18,7 @@ import warnings
 import numpy as np
 import torch
 
-from ._validation import check_pole_batch
+from ._validation import check_factor, check_pole_batch
 from .dmd import DMD_KERNELS
 from .dmd_loss import eigenvalue_loss
 from .engine import TrainResult, _draw, _errors, run_rngs
@@ -112,18 +112,12 @@ class PathwiseConfig:
         if self.matching not in ("nearest", "one-to-one"):
             raise ValueError(f"matching must be 'nearest' or 'one-to-one', got {self.matching!r}")
         if self.backtrack is not None:
-            if isinstance(self.backtrack, (bool, str)) or not isinstance(
-                    self.backtrack, (int, float, np.integer, np.floating)):
-                raise TypeError(f"backtrack must be a real number or None, "
-                                f"got {type(self.backtrack).__name__}")
-            if not (self.backtrack >= 1 and math.isfinite(self.backtrack)):
-                raise ValueError(f"backtrack must be finite and at least 1, got {self.backtrack}")
+            check_factor(self.backtrack, "backtrack", 1)
         if self.dmd not in DMD_KERNELS:
             raise ValueError(f"dmd must be one of {DMD_KERNELS}, got {self.dmd!r}")
         if self.lr_schedule not in ("constant", "cosine"):
             raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
-        if not (0 < self.lr_decay <= 1):
-            raise ValueError(f"lr_decay must lie in (0, 1], got {self.lr_decay}")
+        check_factor(self.lr_decay, "lr_decay", 0, 1, low_open=True)
         if self.clamp_gradient not in CLAMP_GRADIENTS:
             raise ValueError(f"clamp_gradient must be one of {CLAMP_GRADIENTS}, "
                              f"got {self.clamp_gradient!r}")
