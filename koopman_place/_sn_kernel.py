@@ -5,7 +5,10 @@ Private to :mod:`koopman_place._sn_solvers`. The numpy/torch gradient of
 calls per minibatch step, and at these sizes (128 windows, hidden 8) the calls,
 not the arithmetic, are most of the fit. Here one call runs a whole epoch:
 every minibatch's forward pass, backward pass and Adam update, on the
-sequences themselves (a window is read where it lies, not copied).
+sequences themselves (a window is read where it lies, not copied). A second
+entry point, :class:`CompiledSNValue`, runs the forward pass alone over
+every window of the held-out sequences: the held-out loss of each epoch,
+about six times faster than the numpy loss of whole sequences.
 
 The windows are processed ``LANES`` at a time, one per element of a GCC/Clang
 vector, so the arithmetic of eight windows is one vector instruction; a last
@@ -46,9 +49,10 @@ static inline kp_vec kp_keep(kp_vec g, kp_vec a) { return kp_vsel(a > 0.0, g, kp
 
 /* Loss and gradient of the M windows idx[0..M) (window n*W + t starts at sample t of
    sequence n); the gradient is written to grad, the loss returned. */
-static double kp_sn_loss_grad(const double *Y, const double *U, long long T, const long long *idx,
-                              long long M, const double *th, double *grad,
-                              double crec, double cpred, double clat) {
+static inline double kp_sn_loss_grad(const double *Y, const double *U, long long T,
+                                     const long long *idx, long long M, const double *th,
+                                     double *grad, double crec, double cpred, double clat,
+                                     const int want_grad) {
   const long long W = T - L;
   const kp_vec zero = kp_splat(0.0);
   kp_vec acc[NTHETA];
@@ -114,7 +118,7 @@ static double kp_sn_loss_grad(const double *Y, const double *U, long long T, con
     }
     /* Back through the decoder, into the latent points. */
     kp_vec dg[L1][K], dgh[L1][K];
-    for (int p = 0; p < NP; ++p) {
+    for (int p = 0; p < NP && want_grad; ++p) {
       const kp_vec *z = p < L1 ? g[p] : gh[p - L];
       kp_vec dq[H];
       for (int d = 0; d < D; ++d) {
@@ -140,10 +144,12 @@ static double kp_sn_loss_grad(const double *Y, const double *U, long long T, con
       for (int k = 0; k < K; ++k) {
         kp_vec e = (gh[p][k] - g[p][k]) * mask;
         lossv += e * e * clat;
+        if (!want_grad) continue;
         kp_vec de = e * (2.0 * clat);
         dgh[p][k] += de;
         dg[p][k] -= de;
       }
+    if (!want_grad) continue;
     /* Back through the prediction steps; gh_0 is g_0. */
     for (int p = L; p >= 1; --p) {
       for (int k = 0; k < K; ++k) {
@@ -173,6 +179,7 @@ static double kp_sn_loss_grad(const double *Y, const double *U, long long T, con
   }
   double loss = 0.0;
   for (int l = 0; l < KP_LANES; ++l) loss += lossv[l];
+  if (!want_grad) return loss;
   for (int i = 0; i < NTHETA; ++i) {
     double s = 0.0;
     for (int l = 0; l < KP_LANES; ++l) s += acc[i][l];
@@ -195,7 +202,7 @@ double kp_sn_epoch(const double *Y, const double *U, long long T, const long lon
   const double clat = KP_W1 / ((double) M * L * K);
   double total = 0.0;
   for (long long s = 0; s < n_steps; ++s) {
-    double loss = kp_sn_loss_grad(Y, U, T, order + s * M, M, theta, grad, crec, cpred, clat);
+    double loss = kp_sn_loss_grad(Y, U, T, order + s * M, M, theta, grad, crec, cpred, clat, 1);
     total += loss;
     int finite = isfinite(loss);
     for (int i = 0; i < NTHETA && finite; ++i) finite = isfinite(grad[i]);
@@ -226,7 +233,16 @@ double kp_sn_loss(const double *Y, const double *U, long long T, const long long
                   const double *theta, double *grad) {
   const double crec = KP_W0 / ((double) M * L1 * D), cpred = KP_W2 / ((double) M * L * D);
   const double clat = KP_W1 / ((double) M * L * K);
-  return kp_sn_loss_grad(Y, U, T, idx, M, theta, grad, crec, cpred, clat);
+  return kp_sn_loss_grad(Y, U, T, idx, M, theta, grad, crec, cpred, clat, 1);
+}
+
+/* The loss alone, without the backward pass: the held-out loss of every window of the
+   held-out sequences, once per epoch. */
+double kp_sn_value(const double *Y, const double *U, long long T, const long long *idx, long long M,
+                   const double *theta) {
+  const double crec = KP_W0 / ((double) M * L1 * D), cpred = KP_W2 / ((double) M * L * D);
+  const double clat = KP_W1 / ((double) M * L * K);
+  return kp_sn_loss_grad(Y, U, T, idx, M, theta, 0, crec, cpred, clat, 0);
 }
 """
 
@@ -254,6 +270,8 @@ def sn_kernel(D, K, J, H, L, weights):
             lib.kp_sn_epoch.argtypes = [p, p, ll, p, ll, ll, p, p, p, p, p, p, p, ll,
                                         ctypes.c_double, ctypes.c_double, ctypes.c_double]
             lib.kp_sn_loss.argtypes = [p, p, ll, p, ll, p, p]
+            lib.kp_sn_value.restype = ctypes.c_double
+            lib.kp_sn_value.argtypes = [p, p, ll, p, ll, p]
         _LIBS[key] = lib
     return _LIBS[key]
 
@@ -304,3 +322,28 @@ class CompiledSNEpoch:
             as_void_p(idx, idx.shape, "idx", np.int64), len(idx),
             as_void_p(self.theta, (n,), "theta"), as_void_p(grad, (n,), "grad"))
         return loss, grad
+
+
+class CompiledSNValue:
+    """The SN loss of every window of the sequences ``Y (N, T, D)``, ``U (N, T-1, J)`` at
+    the flat parameters `theta` (read at each call): the held-out loss of an epoch.
+
+    The forward pass of :class:`CompiledSNEpoch` without its backward pass;
+    equal to :class:`~koopman_place._sn_solvers._SNSequenceLoss` to rounding
+    (the sums run in another order).
+    """
+
+    def __init__(self, lib, Y, U, theta, L):
+        self.lib = lib
+        self.Y = np.ascontiguousarray(Y, dtype=np.float64)
+        self.U = np.ascontiguousarray(U, dtype=np.float64)
+        N, self.T, _ = self.Y.shape
+        self.idx = np.arange(N * (self.T - L), dtype=np.int64)
+        self.theta = theta
+        self._args = (as_void_p(self.Y, self.Y.shape, "Y"), as_void_p(self.U, self.U.shape, "U"),
+                      self.T, as_void_p(self.idx, self.idx.shape, "idx", np.int64), len(self.idx),
+                      as_void_p(theta, theta.shape, "theta"))
+
+    def __call__(self):
+        return self.lib.kp_sn_value(*self._args)
+

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from .nn import mlp_forward
 from .optim import BatchedAdam, select_policies
-from ._sn_kernel import CompiledSNEpoch, sn_kernel
+from ._sn_kernel import CompiledSNEpoch, CompiledSNValue, sn_kernel
 
 
 def _windows(Y, U, L):
@@ -413,19 +413,21 @@ def _fit_one_adam(theta, Ytr, Utr, Yva, Uva, seed, config, D, K, J, H):
     n_windows = Ytr.shape[0] * (Ytr.shape[1] - L)
     batch = min(config.batch_size, n_windows)
     n_steps = max(1, n_windows // batch)
-    f_va = _SNSequenceLoss(Yva, Uva, L, config.weights, theta, D, K, J, H)
     opt = _FlatAdam(theta, config.resolved_lr, n_table=config.max_epochs * n_steps)
     best, best_val, best_epoch = theta[0].copy(), np.inf, 0
     hist_tr, hist_va = [], []
     shuffle = np.random.default_rng([seed, 13])
     lib = sn_kernel(D, K, J, H, L, config.weights) if config.kernel == "compiled" else None
     if lib is not None:
-        # The same minibatches and Adam, one C call per epoch (decision D20).
+        # The same minibatches and Adam, one C call per epoch (decision D20), and the
+        # held-out loss in one more.
         fast = CompiledSNEpoch(lib, Ytr, Utr, theta[0], opt._c1, opt._c2)
+        f_va = CompiledSNValue(lib, Yva, Uva, theta[0], L)
 
         def run_epoch():
             return fast.epoch(shuffle.permutation(n_windows)[:n_steps * batch].reshape(n_steps, batch))
     else:
+        f_va = _SNSequenceLoss(Yva, Uva, L, config.weights, theta, D, K, J, H)
         X_tr, U_tr = _window_arrays(Ytr, Utr, L)
         run_epoch = _numpy_epochs(theta, grad, opt, X_tr, U_tr, shuffle, batch, n_steps, config, D, K, J, H)
     for epoch in range(config.max_epochs):

@@ -8,7 +8,7 @@ from koopman_place._sn_solvers import (_FlatAdam, _losses, _point_major, _segmen
                                       _sequence_losses, _SNGradient, _SNSequenceLoss,
                                       _theta_layout, _to_theta, _window_arrays, _windows)
 from koopman_place.identification import AutoencoderConfig, fit_koopman_autoencoder
-from koopman_place._sn_kernel import CompiledSNEpoch, sn_kernel
+from koopman_place._sn_kernel import CompiledSNEpoch, CompiledSNValue, sn_kernel
 from koopman_place.nn import mlp_init
 from koopman_place.optim import BatchedAdam
 
@@ -214,6 +214,13 @@ def test_hand_written_loss_and_gradient_equal_autograd(D, K, J, H, L, weights):
     sub = np.random.default_rng(0).permutation(yw.shape[1])[:11]
     ref_sub = _losses(psi, dec, params[8], params[9], yw[:, sub], uw[:, sub], weights)
     np.testing.assert_allclose(kern.loss_and_grad(sub)[0], ref_sub.item(), rtol=1e-12)
+    # The compiled held-out loss (forward pass only) reads theta at each call.
+    value = CompiledSNValue(lib, Y, U, theta[0], L)
+    np.testing.assert_allclose(value(), ref.item(), rtol=1e-12)
+    theta *= 1.1
+    np.testing.assert_allclose(value(), _SNSequenceLoss(Y, U, L, weights, theta, D, K, J, H)(),
+                               rtol=1e-12)
+    assert value() != c_loss
 
 
 def test_flat_adam_equals_batched_adam_to_the_bit():
