@@ -161,7 +161,7 @@ class DesignOptions:
         SN fits per seed for the proposed methods' start (decision D21 of the
         README): the first is the paper's single fit, the others start from
         other initialisations with the same held-out sequences, and the fit
-        of least held-out loss is kept (our choice: 5; 1 is the paper's). The
+        of least held-out loss is kept (our choice: 3; 1 is the paper's). The
         SN baseline always uses the single fit.
     check_runs : int
         ``method="koopman"``: fresh closed-loop runs (their own random
@@ -257,7 +257,7 @@ class DesignOptions:
     score: str = "compiled"
     sn_kernel: str = "compiled"
     dmd_kernel: str = "compiled"
-    sn_restarts: int = 5
+    sn_restarts: int = 3
     starts: int = 2
     backtrack: object = 10.0
     check_runs: int = 50

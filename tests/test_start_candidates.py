@@ -233,11 +233,11 @@ def test_sn_restarts_one_is_the_single_fit_and_is_checked():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         c1 = design_pole_placement(plant, POLES, seed=2, sn_restarts=1, init="sn", **TINY)
-        c5 = design_pole_placement(plant, POLES, seed=2, init="sn", **TINY)
+        c3 = design_pole_placement(plant, POLES, seed=2, init="sn", **TINY)
     assert "sn_restart_validation_loss" not in c1.info
-    losses = c5.info["sn_restart_validation_loss"]
+    losses = c3.info["sn_restart_validation_loss"]
     single = identify_sn(plant, [2], 2, DesignOptions(**TINY)).validation_loss[0]
-    assert len(losses) == DesignOptions().sn_restarts == 5 and losses[0] == single
+    assert len(losses) == DesignOptions().sn_restarts == 3 and losses[0] == single
     with pytest.raises(ValueError, match="sn_restarts"):
         DesignOptions(sn_restarts=0)
     with pytest.raises(TypeError, match="sn_restarts"):
