@@ -118,10 +118,42 @@ def speed(batched_epochs):
               f"parameter difference {_max_difference(f, ref):.2e}, held-out loss difference "
               f"{np.abs(f.validation_loss - ref.validation_loss).max():.2e}")
 
+    held_out_loss(plant, opts)
+
     t0, c0 = time.perf_counter(), time.process_time()
     koopman_place.identify_sn(plant, [0], 2, DesignOptions())
     print(f"identify_sn(vanderpol, [0], 2, DesignOptions()): wall {time.perf_counter() - t0:.2f} s, "
           f"cpu {time.process_time() - c0:.2f} s")
+
+
+def held_out_loss(plant, opts, repeats=300):
+    """The held-out loss of one epoch: the numpy loss of whole sequences against the compiled one."""
+    from koopman_place._sn_kernel import CompiledSNValue, sn_kernel
+    from koopman_place._sn_solvers import _SNSequenceLoss, _theta_layout
+    cfg = _config(2)
+    Y, U = identification_data(plant, [0], opts.n_sequences, opts.T)
+    # The held-out share of a design's data (20 of 100 sequences), at random parameters.
+    Yva, Uva = Y[0, :20], U[0, :20]
+    D, K, J, H, L = Y.shape[-1], 2, U.shape[-1], cfg.hidden, cfg.horizon
+    n = sum(r * c for r, c in _theta_layout(D, K, J, H))
+    theta = 0.3 * np.random.default_rng(0).standard_normal((1, n))
+    lib = sn_kernel(D, K, J, H, L, cfg.weights)
+    if lib is None:
+        print("held-out loss: no C compiler, only the numpy loss")
+        return
+    losses = {"numpy": _SNSequenceLoss(Yva, Uva, L, cfg.weights, theta, D, K, J, H),
+              "compiled": CompiledSNValue(lib, Yva, Uva, theta[0], L)}
+    times = {}
+    for name, f in losses.items():
+        f()
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            value = f()
+        times[name] = ((time.perf_counter() - t0) / repeats, value)
+    (t_np, v_np), (t_c, v_c) = times["numpy"], times["compiled"]
+    print(f"held-out loss of 20 sequences (once an epoch): numpy {t_np * 1e3:.3f} ms, compiled "
+          f"{t_c * 1e3:.3f} ms ({t_np / t_c:.1f} x compiled); relative difference "
+          f"{abs(v_np - v_c) / abs(v_np):.1e}")
 
 
 def _parse_overrides(text):
