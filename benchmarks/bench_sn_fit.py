@@ -132,8 +132,9 @@ def held_out_loss(plant, opts, repeats=300):
     from koopman_place._sn_solvers import _SNSequenceLoss, _theta_layout
     cfg = _config(2)
     Y, U = identification_data(plant, [0], opts.n_sequences, opts.T)
-    # The held-out share of a design's data (20 of 100 sequences), at random parameters.
-    Yva, Uva = Y[0, :20], U[0, :20]
+    # The held-out share of a design's data (as the fit splits it), at random parameters.
+    n_val = max(1, round(cfg.validation_fraction * opts.n_sequences))
+    Yva, Uva = Y[0, :n_val], U[0, :n_val]
     D, K, J, H, L = Y.shape[-1], 2, U.shape[-1], cfg.hidden, cfg.horizon
     n = sum(r * c for r, c in _theta_layout(D, K, J, H))
     theta = 0.3 * np.random.default_rng(0).standard_normal((1, n))
@@ -151,7 +152,7 @@ def held_out_loss(plant, opts, repeats=300):
             value = f()
         times[name] = ((time.perf_counter() - t0) / repeats, value)
     (t_np, v_np), (t_c, v_c) = times["numpy"], times["compiled"]
-    print(f"held-out loss of 20 sequences (once an epoch): numpy {t_np * 1e3:.3f} ms, compiled "
+    print(f"held-out loss of {n_val} sequences (once an epoch): numpy {t_np * 1e3:.3f} ms, compiled "
           f"{t_c * 1e3:.3f} ms ({t_np / t_c:.1f} x compiled); relative difference "
           f"{abs(v_np - v_c) / abs(v_np):.1e}")
 

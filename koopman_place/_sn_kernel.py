@@ -48,11 +48,14 @@ static inline kp_vec kp_relu(kp_vec s) { return kp_vsel(s > 0.0, s, kp_splat(0.0
 static inline kp_vec kp_keep(kp_vec g, kp_vec a) { return kp_vsel(a > 0.0, g, kp_splat(0.0)); }
 
 /* Loss and gradient of the M windows idx[0..M) (window n*W + t starts at sample t of
-   sequence n); the gradient is written to grad, the loss returned. */
+   sequence n); the gradient is written to grad, the loss returned. With want_grad 0 the
+   backward pass is skipped and grad is not touched. */
 static inline double kp_sn_loss_grad(const double *Y, const double *U, long long T,
                                      const long long *idx, long long M, const double *th,
-                                     double *grad, double crec, double cpred, double clat,
-                                     const int want_grad) {
+                                     double *grad, const int want_grad) {
+  /* The loss weights over the M windows: the mean of each term. */
+  const double crec = KP_W0 / ((double) M * L1 * D), cpred = KP_W2 / ((double) M * L * D);
+  const double clat = KP_W1 / ((double) M * L * K);
   const long long W = T - L;
   const kp_vec zero = kp_splat(0.0);
   kp_vec acc[NTHETA];
@@ -198,11 +201,9 @@ double kp_sn_epoch(const double *Y, const double *U, long long T, const long lon
                    long long n_steps, long long M, double *theta, double *grad, double *m,
                    double *v, long long *taken, const double *c1, const double *c2,
                    long long n_table, double beta1, double beta2, double eps) {
-  const double crec = KP_W0 / ((double) M * L1 * D), cpred = KP_W2 / ((double) M * L * D);
-  const double clat = KP_W1 / ((double) M * L * K);
   double total = 0.0;
   for (long long s = 0; s < n_steps; ++s) {
-    double loss = kp_sn_loss_grad(Y, U, T, order + s * M, M, theta, grad, crec, cpred, clat, 1);
+    double loss = kp_sn_loss_grad(Y, U, T, order + s * M, M, theta, grad, 1);
     total += loss;
     int finite = isfinite(loss);
     for (int i = 0; i < NTHETA && finite; ++i) finite = isfinite(grad[i]);
@@ -231,18 +232,14 @@ double kp_sn_epoch(const double *Y, const double *U, long long T, const long lon
 /* The loss and gradient alone (for tests and the numpy kernel's cross-check). */
 double kp_sn_loss(const double *Y, const double *U, long long T, const long long *idx, long long M,
                   const double *theta, double *grad) {
-  const double crec = KP_W0 / ((double) M * L1 * D), cpred = KP_W2 / ((double) M * L * D);
-  const double clat = KP_W1 / ((double) M * L * K);
-  return kp_sn_loss_grad(Y, U, T, idx, M, theta, grad, crec, cpred, clat, 1);
+  return kp_sn_loss_grad(Y, U, T, idx, M, theta, grad, 1);
 }
 
 /* The loss alone, without the backward pass: the held-out loss of every window of the
    held-out sequences, once per epoch. */
 double kp_sn_value(const double *Y, const double *U, long long T, const long long *idx, long long M,
                    const double *theta) {
-  const double crec = KP_W0 / ((double) M * L1 * D), cpred = KP_W2 / ((double) M * L * D);
-  const double clat = KP_W1 / ((double) M * L * K);
-  return kp_sn_loss_grad(Y, U, T, idx, M, theta, 0, crec, cpred, clat, 0);
+  return kp_sn_loss_grad(Y, U, T, idx, M, theta, 0, 0);
 }
 """
 

@@ -228,20 +228,17 @@ def train_pathwise(plant, policy, targets, seeds, config=None, callback=None):
             # A non-finite validation error is a cliff as well.
             back[idx] = ~(err <= config.backtrack * best_err[idx]) & np.isfinite(best_err[idx])
             if back.any():
-                _restore(back)
+                # Back to the best parameters, with fresh Adam moments.
+                opt.restore(back, best)
                 lr[back] *= config.lr_decay
         stale = active & (step - clock >= config.patience) & (step > 0)
         decay = stale & (decays_left > 0)
         if decay.any():
-            _restore(decay)
+            opt.restore(decay, best)
             lr[decay] *= config.lr_decay
             decays_left[decay] -= 1
             clock[decay] = step
         return stale & ~decay
-
-    def _restore(which):
-        # Back to the best parameters, with fresh Adam moments.
-        opt.restore(which, best)
 
     validate(0)
     step = 0
