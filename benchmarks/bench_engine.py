@@ -203,7 +203,7 @@ def _per_policy_epoch_cost(name, n_epochs, P=60):
 def bench_projection(stop_runs, n_epochs):
     print("(3) projected wall time of Table 1 at the paper's protocol "
           "(4 systems x 6 targets x 10 seeds x {ours, RL})")
-    costs = {name: _per_policy_epoch_cost(name, n_epochs) for name in systems.SYSTEMS}
+    costs = {name: _per_policy_epoch_cost(name, n_epochs) for name in systems.PAPER_SYSTEMS}
     for name, (ck, cr) in costs.items():
         print(f"    {name:16s} per policy-epoch (60 at once, validation included): "
               f"ours {ck * 1e3:5.2f} ms, RL {cr * 1e3:5.2f} ms")
