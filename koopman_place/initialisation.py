@@ -213,17 +213,8 @@ def affine_koopman_parameters(k, y_e, u_e, A_lat, B_lat, poles, hidden, seed, ma
 
 
 def _latent_pair(A, B, K):
-    """A K-dimensional latent pair from a D-dimensional model (the leading block when K < D)."""
-    D = A.shape[0]
-    if K == D:
-        return A, B
-    if K < D:
-        return A[:K, :K], B[:K]
-    A_lat = np.eye(K) * 0.5
-    A_lat[:D, :D] = A
-    B_lat = np.zeros((K, B.shape[1]))
-    B_lat[:D] = B
-    return A_lat, B_lat
+    """A K-dimensional latent pair from a D-dimensional model, ``K <= D`` (the leading block)."""
+    return A[:K, :K], B[:K]
 
 
 def linear_candidates(Y, U, poles, seed, options):
@@ -237,7 +228,10 @@ def linear_candidates(Y, U, poles, seed, options):
     the README): near ``|lambda| = 1`` small errors of an identified model
     move the placed poles a lot, and a gain-margin scan on the validation
     runs of the real plant corrects the loop gain from data. A model that
-    cannot place the poles is left out.
+    cannot place the poles is left out. With more target poles than
+    measurements (``K > D``, a lifted latent space) no law ``u = u_e - k (y -
+    y_e)`` can place them all, so there are none: the start is then the SN
+    fit alone, as in the paper.
 
     Parameters
     ----------
@@ -249,6 +243,8 @@ def linear_candidates(Y, U, poles, seed, options):
     """
     D, J = Y.shape[-1], U.shape[-1]
     K = len(poles)
+    if K > D:
+        return {}
     design = complete_pole_set(poles, D, options.extra_poles, label="the linear start")
     models = {}
     from .identification import fit_linear_model

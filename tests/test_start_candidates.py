@@ -242,3 +242,33 @@ def test_sn_restarts_one_is_the_single_fit_and_is_checked():
         DesignOptions(sn_restarts=0)
     with pytest.raises(TypeError, match="sn_restarts"):
         DesignOptions(sn_restarts=2.5)
+
+
+def _position_only_oscillator():
+    # Two states, one measurement: two target poles lift y into K = 2 > D = 1.
+    import casadi as ca
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u", 1)
+    rhs = ca.vertcat(x[1], -x[0] - 0.5 * x[0] ** 3 - 0.1 * x[1] + u)
+    return systems.ControlSystem(states=x, inputs=u, rhs=rhs, output=[x[0]], state_bounds=(-5, 5),
+                                 input_bounds=(-2, 2), initial_state=(-1, 1), name="position-only")
+
+
+def test_more_poles_than_measurements_start_from_the_sn_fit():
+    """K > D: no linear law places K poles, so there are no linear starts and the design is the
+    paper's (SN start, then training) instead of an error; the SL baseline still refuses."""
+    plant = _position_only_oscillator()
+    Y, U = plant.random_control_data(20, 100, seed=0)
+    assert linear_candidates(Y, U, POLES, 0, DesignOptions()) == {}
+    # K <= D keeps its starts.
+    assert "sl" in linear_candidates(Y, U, POLES[:0].tolist() + [0.9], 0, DesignOptions())
+    for method in ("koopman", "pathwise"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            c = design_pole_placement(plant, POLES, method=method, seed=0,
+                                      **dict(TINY, pathwise_steps=4, pathwise_eval_every=2))
+        assert c.info["init"] == "sn"
+        assert c.F.shape == (1, 2)
+        assert np.isfinite(c.evaluate(n_runs=4, seed=1))
+    with pytest.raises(ValueError, match="1-dimensional model"):
+        design_pole_placement(plant, POLES, method="sl", seed=0, **TINY)
