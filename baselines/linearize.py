@@ -180,16 +180,25 @@ def _operating_point(plant, operating_point, tol):
 
 
 def _measurement_law(plant, K, x_e, u_e):
-    """``u = W y + b`` from ``u = u_e - K (x - x_e)`` through the linearised output."""
+    """``u = W y + b`` from ``u = u_e - K (x - x_e)`` through the linearised output.
+
+    With ``C = dh/dx`` at ``x_e`` the state is recovered as ``x - x_e = C^-1 (y - y_e)``, and by
+    least squares, ``C^+ (y - y_e)``, when there are more measurements than states (``C`` of full
+    column rank). Fewer measurements than states, or a ``C`` whose condition number exceeds
+    ``1e10``, leave the state undefined: a ValueError.
+    """
     if plant.output is plant.states:
         return -K, u_e + K @ x_e
     C = plant.output_jacobian(x_e)
-    if C.shape[0] != C.shape[1] or np.linalg.cond(C) > _MAX_OUTPUT_COND:
+    D, n = C.shape
+    cond = np.linalg.cond(C) if D >= n else np.inf
+    if D < n or cond > _MAX_OUTPUT_COND:
+        why = (f"fewer measurements ({D}) than states ({n})" if D < n
+               else f"condition {cond:.3g}")
         raise ValueError(f"the measurement of {plant.name!r} is not the identity and its Jacobian "
-                         f"dh/dx at x_e has shape {C.shape} and condition "
-                         f"{np.linalg.cond(C) if C.shape[0] == C.shape[1] else np.inf:.3g}: "
-                         f"the state cannot be recovered from y, so state feedback is undefined")
-    KC = np.linalg.solve(C.T, K.T).T
+                         f"dh/dx at x_e has shape {C.shape}, {why}: the state cannot be recovered "
+                         f"from y, so state feedback is undefined")
+    KC = np.linalg.solve(C.T, K.T).T if D == n else K @ np.linalg.pinv(C)
     y_e = np.asarray(plant.output_function()(x_e), dtype=float).ravel()
     return -KC, u_e + KC @ y_e
 

@@ -180,8 +180,28 @@ def test_square_invertible_output_is_transformed_and_others_refused():
     xs = np.array([0.3, -0.7])
     y = np.array([xs[0], xs[0] + 2 * xs[1]])
     np.testing.assert_allclose(d.W @ y + d.b, d.u_e - d.K @ (xs - d.x_e), atol=1e-14)
-    with pytest.raises(ValueError, match="cannot be recovered"):
+    with pytest.raises(ValueError, match="fewer measurements .1. than states .2.*cannot be recovered"):
         linearization_design(systems.ControlSystem(output=x[0] ** 2 + x[1], **kw), [0.9, 0.8])
+    # dh/dx = [[1, 1], [2, 2]] at any x: singular.
+    with pytest.raises(ValueError, match="condition .*cannot be recovered"):
+        linearization_design(systems.ControlSystem(output=ca.vertcat(x[0] + x[1], 2 * (x[0] + x[1])),
+                                                   **kw), [0.9, 0.8])
+
+
+def test_redundant_output_recovers_the_state_by_least_squares():
+    """More measurements than states (C of full column rank): x - x_e = C^+ (y - y_e), so on any
+    consistent measurement the law is the state feedback u_e - K (x - x_e)."""
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+    rhs = ca.vertcat(x[1], -x[0] - 0.1 * x[1] + u)
+    kw = {"states": x, "inputs": u, "rhs": rhs, "input_bounds": (-5, 5), "initial_state": (-1, 1)}
+    plant = systems.ControlSystem(output=ca.vertcat(x[0], x[1], x[0] + x[1]), **kw)
+    d = linearization_design(plant, [0.9, 0.8])
+    ref = linearization_design(systems.ControlSystem(**kw), [0.9, 0.8])
+    np.testing.assert_allclose(d.K, ref.K, rtol=1e-12)
+    C = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    np.testing.assert_allclose(d.W, -ref.K @ np.linalg.pinv(C), atol=1e-14)
+    for xs in (np.array([0.3, -0.7]), np.array([-1.2, 0.4])):
+        np.testing.assert_allclose(d.W @ (C @ xs) + d.b, d.u_e - d.K @ (xs - d.x_e), atol=1e-14)
 
 
 def test_bad_operating_points():
