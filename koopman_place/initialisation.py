@@ -34,7 +34,7 @@ from .simulator import fast_simulator
 
 __all__ = ["OperatingPointEstimate", "estimate_operating_point", "fit_local_linear_model",
            "affine_koopman_parameters", "linear_candidates", "select_initialisation",
-           "INIT_CHOICES"]
+           "INIT_CHOICES", "RANK_TOL", "measurement_subspace"]
 
 #: Values of ``DesignOptions.init``.
 INIT_CHOICES = ("select", "sn", "local", "sl")
@@ -217,6 +217,52 @@ def _latent_pair(A, B, K):
     return A[:K, :K], B[:K]
 
 
+# Principal directions of the standardised measurements whose singular value is below this
+# fraction of the largest carry nothing but noise (redundant sensors; decision D12 of the README).
+# The paper's plants sit at 0.41 or more; a duplicated or summed sensor at noise 1e-2 near 0.01.
+RANK_TOL = 0.05
+
+
+def measurement_subspace(Y, tol=RANK_TOL):
+    """Projection onto the excited directions of the measurements, or None when all are excited.
+
+    The samples of `Y` are centred and standardised per channel; the
+    right singular vectors whose singular value is at least `tol` times the
+    largest span the directions the data excite. A channel that never moves
+    counts as unexcited.
+
+    Parameters
+    ----------
+    Y : numpy.ndarray, shape (N, T, D)
+    tol : float
+
+    Returns
+    -------
+    P : numpy.ndarray, shape (r, D), or None
+        ``z = P y`` are the ``r < D`` excited coordinates (rows orthonormal
+        in standardised units); None when ``r = D``.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> x = rng.standard_normal((4, 50, 2))
+    >>> Y = np.concatenate([x, x[..., :1] + x[..., 1:]], axis=-1)   # a third, summed sensor
+    >>> measurement_subspace(Y).shape
+    (2, 3)
+    >>> measurement_subspace(x) is None
+    True
+    """
+    D = Y.shape[-1]
+    Z = Y.reshape(-1, D)
+    std = Z.std(axis=0)
+    scale = np.where(std > 0, std, 1.0)
+    s, Vt = np.linalg.svd((Z - Z.mean(axis=0)) / scale, full_matrices=False)[1:]
+    r = int((s > tol * s[0]).sum()) if s[0] > 0 else 0
+    if r == D:
+        return None
+    return Vt[:r] / scale
+
+
 def linear_candidates(Y, U, poles, seed, options):
     """The data-driven linear starting points of one job, as ``name -> (psi_layers, A, B)``.
 
@@ -233,6 +279,14 @@ def linear_candidates(Y, U, poles, seed, options):
     y_e)`` can place them all, so there are none: the start is then the SN
     fit alone, as in the paper.
 
+    Measurements that excite fewer than ``D`` directions (redundant sensors,
+    :func:`measurement_subspace`) would give a model with a mode that is
+    noise alone, and placing a pole on it takes a huge gain. There the
+    models are fitted in the ``r >= K`` excited coordinates ``z = P y``
+    instead, and their laws ``u = u_e - k_z (P y - z_e)`` are named
+    ``"sl[pc2]"``, ``"local(0.5)[pc2]"`` and so on (unless `extra_poles` is
+    given, which fixes the model's dimension at ``D``).
+
     Parameters
     ----------
     Y : numpy.ndarray, shape (N, T, D)
@@ -245,19 +299,28 @@ def linear_candidates(Y, U, poles, seed, options):
     K = len(poles)
     if K > D:
         return {}
-    design = complete_pole_set(poles, D, options.extra_poles, label="the linear start")
+    P = measurement_subspace(Y) if options.extra_poles is None else None
+    if P is not None and P.shape[0] < K:
+        P = None
+    tag = "" if P is None else f"[pc{P.shape[0]}]"
+    Z = Y if P is None else Y @ P.T
+    n = Z.shape[-1]
+    design = complete_pole_set(poles, n, options.extra_poles, label="the linear start")
     models = {}
     from .identification import fit_linear_model
-    A, B = fit_linear_model(Y, U)
-    models["sl"] = (A, B, np.zeros(D), np.zeros(J))
+    A, B = fit_linear_model(Z, U)
+    models["sl" + tag] = (A, B, np.zeros(n), np.zeros(J))
     for h in options.init_bandwidths:
-        point = estimate_operating_point(Y, U, bandwidth=h)
-        A, B = fit_local_linear_model(Y, U, point, bandwidth=h)
-        models[f"local({h:g})"] = (A, B, point.y, point.u)
+        point = estimate_operating_point(Z, U, bandwidth=h)
+        A, B = fit_local_linear_model(Z, U, point, bandwidth=h)
+        models[f"local({h:g}){tag}"] = (A, B, point.y, point.u)
     out = {}
     for name, (A, B, y_e, u_e) in models.items():
         try:
             k = _place(A, B, design, options.max_cond)
+            if P is not None:
+                # u = u_e - k_z (P y - z_e) as a law in y: k = k_z P, about any y_e with P y_e = z_e.
+                k, y_e = k @ P, np.linalg.pinv(P) @ y_e
             A_lat, B_lat = _latent_pair(A, B, K)
             for g in options.init_gain_scales:
                 out[name if g == 1.0 else f"{name} x{g:g}"] = affine_koopman_parameters(

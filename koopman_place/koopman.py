@@ -131,7 +131,7 @@ def initial_policy(plant, jobs, options, cache, extra=None):
         Y, U = data[seed]
         cands = linear_candidates(Y, U, target, seed, options)
         if options.init == "sl":
-            cands = {k: v for k, v in cands.items() if k == "sl"}
+            cands = {k: v for k, v in cands.items() if k.split("[")[0] == "sl" and " x" not in k}
         elif options.init == "local":
             cands = {k: v for k, v in cands.items() if k.startswith("local")}
         if sn_policy is not None:

@@ -272,3 +272,53 @@ def test_more_poles_than_measurements_start_from_the_sn_fit():
         assert np.isfinite(c.evaluate(n_runs=4, seed=1))
     with pytest.raises(ValueError, match="1-dimensional model"):
         design_pole_placement(plant, POLES, method="sl", seed=0, **TINY)
+
+
+def _summed_sensor_oscillator():
+    # y = (x1, x2, x1 + x2): three measurements of two states.
+    import casadi as ca
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u", 1)
+    rhs = ca.vertcat(x[1], -x[0] - 0.5 * x[0] ** 3 - 0.1 * x[1] + u)
+    return systems.ControlSystem(states=x, inputs=u, rhs=rhs, output=[x[0], x[1], x[0] + x[1]],
+                                 state_bounds=(-5, 5), input_bounds=(-2, 2),
+                                 initial_state=(-1, 1), name="summed-sensor")
+
+
+def test_redundant_measurements_give_linear_starts_in_their_excited_coordinates():
+    """A summed third sensor excites two directions only: the linear starts are fitted in those
+    (named [pc2]) and are laws u = -k_z P y; the full three-dimensional model places a pole on a
+    noise mode and its start is an order of magnitude worse on the same runs."""
+    from koopman_place.engine import evaluate_policies
+    from koopman_place.initialisation import measurement_subspace
+    plant = _summed_sensor_oscillator()
+    Y, U = plant.random_control_data(100, 200, seed=0)
+    P = measurement_subspace(Y)
+    assert P.shape == (2, 3)
+    C = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    assert np.linalg.matrix_rank(P @ C) == 2
+    for make in (systems.vanderpol, systems.rossler, systems.coupled_oscillators):
+        assert measurement_subspace(make().random_control_data(20, 100, seed=0)[0]) is None
+    opts = DesignOptions(init_gain_scales=(1.0,))
+    cands = linear_candidates(Y, U, POLES, 0, opts)
+    assert set(cands) == {"sl[pc2]", "local(0.25)[pc2]", "local(0.5)[pc2]", "local(1)[pc2]"}
+    from koopman_place.identification import fit_linear_model
+    A, B = fit_linear_model(Y @ P.T, U)
+    k_z = np.real(np.asarray(control.acker(A, B, POLES))).reshape(1, -1)
+    y = np.random.default_rng(1).uniform(-2, 2, (7, 3))
+    np.testing.assert_allclose(_law(cands["sl[pc2]"], POLES, y), -(y @ P.T) @ k_z.T, atol=1e-8)
+    # extra_poles fixes the model at D = 3 dimensions: the old, full starts.
+    full = linear_candidates(Y, U, POLES, 0, DesignOptions(init_gain_scales=(1.0,),
+                                                           extra_poles=[0.45]))
+    assert "sl" in full and not any("[" in name for name in full)
+
+    def error(cand):
+        pol = KoopmanPolicy(*cand, POLES[None], max_cond=1e8)
+        return float(evaluate_policies(plant, pol, POLES, n_runs=20, seed=5).mean())
+
+    assert error(cands["sl[pc2]"]) < 0.3 * error(full["sl"])
+    # init="sl" keeps the reduced least-squares start.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        c = design_pole_placement(plant, POLES, seed=0, init="sl", **TINY)
+    assert c.info["init"] == "sl[pc2]"
