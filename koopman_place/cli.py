@@ -2,8 +2,9 @@
 
 Usage::
 
-    koopman-place reproduce [--profile quick|paper|smoke] [--systems S ...] [--methods M ...]
-                            [--targets ABS:ARG ...] [--seeds N] [--eval-runs N] [--out DIR]
+    koopman-place reproduce [--profile paper|quick|paper-one-to-one|multi|smoke]
+                            [--systems S ...] [--methods M ...] [--targets ABS:ARG ...]
+                            [--seeds N] [--eval-runs N] [--out DIR]
                             [--engine local|dask] [--address tcp://HOST:8786] [--workers N]
                             [--seeds-per-unit N] [--retry-failed] [--set KEY=VALUE ...]
                             [--no-shared-dir] [--no-report] [--no-figures] [--quiet]
@@ -78,6 +79,8 @@ def _setting(text):
 
 def build_parser():
     """The argument parser of ``koopman-place``."""
+    from systems import SYSTEMS
+
     from .experiments import PROFILES
     p = argparse.ArgumentParser(
         prog="koopman-place",
@@ -90,11 +93,13 @@ def build_parser():
                                    "skipping finished runs, then write the tables, RESULTS.md and "
                                    "figures.")
     r.add_argument("--profile", default="paper", choices=sorted(PROFILES),
-                   help="protocol: paper (default; hours), quick (<= 10 min on 2 cores), "
-                        "smoke (plumbing check)")
-    r.add_argument("--systems", nargs="+", metavar="SYSTEM",
-                   choices=["vanderpol", "fitzhugh_nagumo", "duffing", "rossler"],
-                   help="subset of systems (default: all four)")
+                   help="protocol: paper (default; Table 1, about 26 min on 2 cores for all "
+                        "seven methods), quick (<= 10 min on 2 cores), paper-one-to-one "
+                        "(Table 2), multi (the two-input plant), smoke (plumbing check); "
+                        "'koopman-place profiles' describes them")
+    r.add_argument("--systems", nargs="+", metavar="SYSTEM", choices=sorted(SYSTEMS),
+                   help="subset of systems (default: the profile's, the paper's four for "
+                        "Table 1)")
     r.add_argument("--methods", nargs="+", type=_method, metavar="METHOD",
                    help="subset of methods: ours (= koopman), sl, sn, rl, linearize, pathwise, "
                         "rl-pathwise, or any registered one (default: all)")

@@ -24,6 +24,12 @@ def test_parser_defaults_and_aliases():
         cli.build_parser().parse_args(["reproduce", "--targets", "0.96"])
     with pytest.raises(SystemExit):
         cli.build_parser().parse_args(["reproduce", "--methods", "lqr"])
+    # Every built-in plant, the multi profile's two-input one too.
+    args = cli.build_parser().parse_args(["reproduce", "--profile", "multi",
+                                          "--systems", "coupled_oscillators"])
+    assert args.systems == ["coupled_oscillators"]
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["reproduce", "--systems", "pendulum"])
 
 
 @pytest.fixture(scope="module")
