@@ -69,12 +69,15 @@ def _max_set_difference(a, b):
 
 def bench_dmd_vs_pydmd(rng):
     Y = _runs(rng, 10, 200, 3)
-    t_ours = _median_time(lambda: hankel_dmd_eigvals(Y, delay=5, rank=2), 51)
     t_ref = _median_time(lambda: _pydmd_loop(Y, 5, 2), 11)
-    diff = _max_set_difference(hankel_dmd_eigvals(Y, 5, 2), _pydmd_loop(Y, 5, 2))
-    print(f"hankel_dmd_eigvals, 10 runs (T=200, D=3, delay 5, rank 2)")
-    print(f"  ours {t_ours * 1e3:8.3f} ms | PyDMD loop {t_ref * 1e3:8.3f} ms | "
-          f"speed-up {t_ref / t_ours:6.1f}x (target >= 20x) | max |eig diff| {diff:.2e}")
+    print("hankel_dmd_eigvals, 10 runs (T=200, D=3, delay 5, rank 2)")
+    for kernel in ("compiled", "torch"):
+        t_ours = _median_time(lambda: hankel_dmd_eigvals(Y, delay=5, rank=2, kernel=kernel), 51)
+        diff = _max_set_difference(hankel_dmd_eigvals(Y, 5, 2, kernel=kernel), _pydmd_loop(Y, 5, 2))
+        label = "ours (default)" if kernel == "compiled" else "ours, torch path"
+        print(f"  {label:16s} kernel={kernel!r:10s} {t_ours * 1e3:8.3f} ms | PyDMD loop "
+              f"{t_ref * 1e3:8.3f} ms | speed-up {t_ref / t_ours:6.1f}x (target >= 20x) | "
+              f"max |eig diff| {diff:.2e}")
 
 
 def bench_dmd_hot_path(rng):

@@ -243,7 +243,7 @@ class PolePlacementController:
             rng = np.random.default_rng(seed)
             x0 = self.plant.sample_initial_states(n_runs, rng)
             Y, _, _ = self.plant.rollout(self, x0, T=T, seed=rng)
-            lam = hankel_dmd_eigvals(Y, delay=self.options.delay, rank=self.K)
+            lam = hankel_dmd_eigvals(Y, delay=self.options.delay, rank=self.K, kernel="torch")
             err = eigenvalue_error(self.poles, lam, matching=matching)
         return err if per_run else float(np.mean(err))
 
@@ -263,7 +263,7 @@ class PolePlacementController:
         T = self._check_T(T)
         n_runs = as_positive_int(n_runs, "n_runs")
         Y, U, X = self.simulate(n_runs, T=T, seed=as_seed(seed))
-        lam = hankel_dmd_eigvals(Y, delay=self.options.delay, rank=self.K)
+        lam = hankel_dmd_eigvals(Y, delay=self.options.delay, rank=self.K, kernel="torch")
         errors = {m: np.asarray(eigenvalue_error(self.poles, lam, matching=m), dtype=float)
                   for m in MATCHINGS}
         deg = degenerate_runs(self.plant, Y, U, X)
@@ -272,7 +272,7 @@ class PolePlacementController:
     def eigvals(self, n_runs=50, seed=123, T=None):
         """Hankel DMD eigenvalues of deterministic closed-loop runs, ``(n_runs, K)``."""
         Y, _, _ = self.simulate(as_positive_int(n_runs, "n_runs"), T=self._check_T(T), seed=seed)
-        return hankel_dmd_eigvals(Y, delay=self.options.delay, rank=self.K)
+        return hankel_dmd_eigvals(Y, delay=self.options.delay, rank=self.K, kernel="torch")
 
     # ------------------------------------------------------------ deploy
     def to_casadi(self, name="controller"):

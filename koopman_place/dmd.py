@@ -23,7 +23,7 @@ def _reversed_tail(n, k):
     return _TAILS[key]
 
 
-def hankel_dmd_eigvals(Y, delay=5, rank=2):
+def hankel_dmd_eigvals(Y, delay=5, rank=2, *, kernel="compiled"):
     """Eigenvalues of rank-truncated Hankel DMD, for a batch of runs at once.
 
     Parameters
@@ -35,12 +35,23 @@ def hankel_dmd_eigvals(Y, delay=5, rank=2):
         Number of delays ``tau`` stacked in a Hankel column. Default 5.
     rank : int, optional
         SVD truncation rank, the number of eigenvalues returned. Default 2.
+    kernel : {"compiled", "torch"}, optional
+        ``"compiled"`` (default) computes each run's ``Ahat`` in generated C
+        (the training reward's kernel, decision D25 of the README), which is
+        three times faster on small batches and falls back to the torch path
+        without a C compiler or for ``D * delay > 32``; ``"torch"`` is the
+        torch path, the reference of every reported error. The two agree to
+        rounding, not to the last bit: 1e-12 on the tests for eigenvalues of
+        well-resolved singular values, 1e-10 for those of noise-level ones,
+        and about 1e-8 at a repeated, defective eigenvalue, which rounding
+        moves by about its square root.
 
     Returns
     -------
     eigvals : ndarray or torch.Tensor of complex128, shape (..., rank)
         A numpy array for numpy (or list) input, a tensor on ``Y``'s device
-        for tensor input. Sorted by descending modulus, then by descending
+        for tensor input. Sorted by descending modulus (moduli within 1e-12
+        of the largest count as equal), then by descending
         imaginary part (a conjugate pair lists its ``Im > 0`` member first),
         then by descending real part. The result carries no gradient.
 
@@ -49,7 +60,8 @@ def hankel_dmd_eigvals(Y, delay=5, rank=2):
     TypeError
         If `delay` or `rank` is not an int, or `Y` is not real numeric data.
     ValueError
-        If `Y` has fewer than 2 dimensions or non-finite entries, if
+        If `kernel` is not one of the two, if `Y` has fewer than 2 dimensions
+        or non-finite entries, if
         ``T <= delay``, if `delay` or `rank` is not positive, or if
         ``rank > min(D * delay, T - delay)``.
 
@@ -96,6 +108,8 @@ def hankel_dmd_eigvals(Y, delay=5, rank=2):
     """
     delay = as_positive_int(delay, "delay")
     rank = as_positive_int(rank, "rank")
+    if not isinstance(kernel, str) or kernel not in DMD_KERNELS:
+        raise ValueError(f"kernel must be one of {DMD_KERNELS}, got {kernel!r}")
     is_torch = isinstance(Y, torch.Tensor)
     device = Y.device if is_torch else None
     Yt = _as_real_float64(Y, "Y")
@@ -116,7 +130,7 @@ def hankel_dmd_eigvals(Y, delay=5, rank=2):
     if Yt.numel() == 0:
         out = torch.zeros(Yt.shape[:-2] + (rank,), dtype=torch.complex128)
         return _like_input(out, is_torch, device)
-    return _like_input(_sort_eigvals(_hankel_dmd_eigvals_unsorted(Yt, delay, rank)),
+    return _like_input(_sort_eigvals(_hankel_dmd_eigvals_kernel(Yt, delay, rank, kernel)),
                        is_torch, device)
 
 
@@ -337,12 +351,19 @@ def _as_complex128(x, name):
 
 
 def _sort_eigvals(lam):
-    # Stable sorts from the least to the most significant key give a
-    # lexicographic order; exact conjugates have bit-identical moduli, so the
-    # imaginary part always decides within a pair.
-    for key in (lambda z: z.real, lambda z: z.imag, torch.abs):
-        idx = torch.sort(-key(lam), dim=-1, stable=True).indices
-        lam = torch.gather(lam, -1, idx)
+    # One lexicographic sort (numpy's lexsort is stable, like the order of
+    # three stable sorts from the least to the most significant key, and a
+    # fifth of their cost); torch.gather keeps any gradient of `lam`. Exact
+    # conjugates have bit-identical moduli, so the imaginary part always
+    # decides within a pair. Moduli within 1e-12 of the set's largest count
+    # as equal, so that ties the arithmetic leaves at the rounding level
+    # (0.5000000000000067 and -0.49999999999997 from one kernel, the reverse
+    # from another) are broken by the next keys on every path.
+    z = lam.detach().cpu().numpy()
+    m = np.abs(z)
+    modulus = np.round(m / np.maximum(m.max(axis=-1, keepdims=True), _TINY) * 1e12)
+    idx = np.lexsort((-z.real, -z.imag, -modulus), axis=-1)
+    lam = torch.gather(lam, -1, torch.from_numpy(idx).to(lam.device))
     # Adding zero turns -0.0 into +0.0, so equal results also print alike.
     return lam + 0.0
 

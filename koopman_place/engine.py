@@ -285,7 +285,7 @@ def _errors(Y, targets_per_run, delay, matching="nearest", dmd="compiled"):
     fast = (Yt.dtype == torch.float64 and Yt.numel() > 0 and delay < T
             and K <= min(D * delay, T - delay) and bool(np.isfinite(Yt.numpy()).all()))
     if not fast:
-        return eigenvalue_error(t, hankel_dmd_eigvals(Yt, delay=delay, rank=K),
+        return eigenvalue_error(t, hankel_dmd_eigvals(Yt, delay=delay, rank=K, kernel=dmd),
                                 matching=matching).numpy()
     return _eigenvalue_error_unchecked(t, _hankel_dmd_eigvals_kernel(Yt, delay, K, dmd),
                                        matching).numpy()

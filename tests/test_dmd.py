@@ -107,15 +107,35 @@ def test_recovers_analytic_eigenvalues_at_noise_1e_2(lam):
         assert np.abs(np.sort_complex(cosine) - target).max() <= tol_cosine
 
 
-def test_sort_order():
-    lam = hankel_dmd_eigvals(_rotation(0.9 * np.exp(0.3j)), delay=5, rank=2)
+@pytest.mark.parametrize("kernel", ["compiled", "torch"])
+def test_sort_order(kernel):
+    lam = hankel_dmd_eigvals(_rotation(0.9 * np.exp(0.3j)), delay=5, rank=2, kernel=kernel)
     assert lam[0].imag > 0 and lam[1] == np.conj(lam[0])
-    # Real eigenvalues of equal modulus: descending real part.
+    # Real eigenvalues of equal modulus: descending real part, although each kernel's
+    # rounding leaves the two moduli apart by about 1e-14 (in opposite directions).
     t = np.arange(40)
     y = (0.5 ** t + (-0.5) ** t + 0.8 ** t)[:, None]
-    lam = hankel_dmd_eigvals(y, delay=5, rank=3)
+    lam = hankel_dmd_eigvals(y, delay=5, rank=3, kernel=kernel)
     np.testing.assert_allclose(lam, [0.8, 0.5, -0.5], atol=1e-10)
     assert np.all(lam.imag == 0)
+
+
+def test_compiled_kernel_equals_torch_path_and_kernel_is_checked():
+    rng = np.random.default_rng(4)
+    Y = np.stack([_rotation(lam) for lam in TARGETS]) + 1e-2 * rng.standard_normal((6, 200, 2))
+    # Rank 4 takes two eigenvalues of noise-level singular values, which the Gram matrix of both
+    # paths resolves to about eps (s_1 / s_r)^2 only.
+    for delay, rank, tol in ((5, 2, 1e-12), (3, 4, 1e-9)):
+        np.testing.assert_allclose(hankel_dmd_eigvals(Y, delay, rank),
+                                   hankel_dmd_eigvals(Y, delay, rank, kernel="torch"),
+                                   rtol=0, atol=tol)
+    # Beyond the kernel's size (D * delay > 32) the compiled choice is the torch path itself.
+    Z = rng.standard_normal((2, 100, 4))
+    np.testing.assert_array_equal(hankel_dmd_eigvals(Z, 9, 2),
+                                  hankel_dmd_eigvals(Z, 9, 2, kernel="torch"))
+    for bad in ("numpy", None, 1):
+        with pytest.raises(ValueError, match="kernel must be one of"):
+            hankel_dmd_eigvals(Y, 5, 2, kernel=bad)
 
 
 def test_batched_equals_loop_and_torch_equals_numpy():

@@ -121,9 +121,11 @@ def test_fast_errors_equal_public_dmd_and_errors_raise_like_it():
     rng = np.random.default_rng(0)
     Y = plant.measurement_noise(rng, 6, 80) + np.sin(0.2 * np.arange(80))[None, :, None]
     targets = np.broadcast_to(check_pole_batch(VDP_POLES), (6, 2))
-    ref = eigenvalue_error(targets, hankel_dmd_eigvals(Y, delay=5, rank=2))
+    ref = eigenvalue_error(targets, hankel_dmd_eigvals(Y, delay=5, rank=2, kernel="torch"))
     np.testing.assert_array_equal(_errors(Y, targets, 5, dmd="torch"), ref)
-    # The compiled DMD kernel (D25, the default) agrees to rounding.
+    # The compiled DMD kernel (D25, the default of both) agrees to rounding.
+    np.testing.assert_array_equal(_errors(Y, targets, 5),
+                                  eigenvalue_error(targets, hankel_dmd_eigvals(Y, delay=5, rank=2)))
     np.testing.assert_allclose(_errors(Y, targets, 5), ref, rtol=1e-10, atol=1e-13)
     Y[2, 10, 0] = np.nan
     with pytest.raises(ValueError, match="finite"):

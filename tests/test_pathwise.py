@@ -249,7 +249,9 @@ def test_degenerate_runs_give_finite_gradients(matching, targets):
     Y0[5] = 1e-300 * Y0[0]                        # tiny scale
     Y = torch.from_numpy(Y0).requires_grad_(True)
     err, ok = eigenvalue_loss(Y, targets, 5, matching)
-    ref = eigenvalue_error(targets, hankel_dmd_eigvals(Y0, 5, 2))
+    # The loss follows the torch path; at run 4's defective eigenvalue the compiled kernel's
+    # rounding moves it by about sqrt(eps) (3e-8).
+    ref = eigenvalue_error(targets, hankel_dmd_eigvals(Y0, 5, 2, kernel="torch"))
     if matching == "nearest":
         np.testing.assert_allclose(err.detach().numpy(), ref, rtol=0, atol=1e-10)
     err.sum().backward()
