@@ -212,6 +212,10 @@ def test_bad_input_gives_clear_errors():
         design_pole_placement(plant, POLES, seed=0.5)
     with pytest.raises(TypeError, match="ControlSystem"):
         design_pole_placement("vanderpol", POLES)
+    # Runs too short for a rank-2 Hankel DMD: refused up front, for every method.
+    for method in ("koopman", "sl", "sn", "linearize", "pathwise", "rl"):
+        with pytest.raises(ValueError, match=r"2 poles need .* min\(2 \* 5, 6 - 5\) = 1.*raise T"):
+            design_pole_placement(plant, POLES, method=method, T=6)
     x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 2)
     two_inputs = systems.ControlSystem(states=x, inputs=u, rhs=ca.vertcat(x[1] + u[0], u[1]),
                                        state_bounds=(-5, 5), input_bounds=(-1, 1))
