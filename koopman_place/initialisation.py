@@ -34,7 +34,8 @@ from .simulator import fast_simulator
 
 __all__ = ["OperatingPointEstimate", "estimate_operating_point", "fit_local_linear_model",
            "affine_koopman_parameters", "linear_candidates", "select_initialisation",
-           "INIT_CHOICES", "RANK_TOL", "measurement_subspace"]
+           "INIT_CHOICES", "RANK_TOL", "measurement_subspace", "BOUND_SHARE",
+           "off_bound_transitions"]
 
 #: Values of ``DesignOptions.init``.
 INIT_CHOICES = ("select", "sn", "local", "sl")
@@ -75,16 +76,62 @@ def _affine_fit(Y, U, weights=None):
     return theta[:D].T, theta[D:D + J].T, theta[-1], std
 
 
-def _kernel_weights(Y, center, bandwidth):
-    """Gaussian weights of the samples ``y[t]`` around `center`, in per-channel standardised units."""
+def _kernel_weights(Y, center, bandwidth, keep=None):
+    """Gaussian weights of the samples ``y[t]`` around `center`, in per-channel standardised units.
+
+    `keep` (``(N, T-1)`` bool, optional) leaves out transitions: they get
+    weight 0 and do not count in the standardisation.
+    """
     D = Y.shape[-1]
     y0 = Y[..., :-1, :].reshape(-1, D)
-    scale = y0.std(axis=0) + 1e-12
+    if keep is None:
+        scale = y0.std(axis=0) + 1e-12
+        d2 = (((y0 - center) / scale) ** 2).sum(1)
+        return np.exp(-0.5 * d2 / bandwidth ** 2)
+    keep = keep.reshape(-1)
+    scale = y0[keep].std(axis=0) + 1e-12
     d2 = (((y0 - center) / scale) ** 2).sum(1)
-    return np.exp(-0.5 * d2 / bandwidth ** 2)
+    return np.exp(-0.5 * d2 / bandwidth ** 2) * keep
 
 
-def estimate_operating_point(Y, U, bandwidth=0.5, n_iter=3):
+# Identification data of a plant that spends more than this share of its transitions at its
+# state bounds (an unstable plant under random controls) has its bound-clipped transitions left
+# out of the local fits (decision D12 of the README). The paper's plants: 1.3% at most.
+BOUND_SHARE = 0.05
+
+
+def off_bound_transitions(Y, state_bounds, noise_std, share=BOUND_SHARE):
+    """The transitions of identity-measured data away from the state bounds, or None.
+
+    A sample lies at a bound when some channel is within five noise standard
+    deviations of it (the state is clipped to the bound after every step, and
+    the measurement adds the noise). A transition is kept when neither of its
+    samples lies at a bound.
+
+    Parameters
+    ----------
+    Y : numpy.ndarray, shape (N, T, D)
+        Measurements of the state itself (``y = x + noise``).
+    state_bounds : pair of numpy.ndarray, shape (D,)
+    noise_std : float
+    share : float
+        The mask is returned only when more than this share of the
+        transitions is left out; below it, None (use every transition).
+
+    Returns
+    -------
+    numpy.ndarray of bool, shape (N, T-1), or None
+    """
+    lo, hi = (np.asarray(b, dtype=float) for b in state_bounds)
+    tol = 5.0 * float(noise_std)
+    at = ((np.abs(Y - lo) <= tol) | (np.abs(Y - hi) <= tol)).any(axis=-1)
+    keep = ~(at[:, :-1] | at[:, 1:])
+    if 1.0 - keep.mean() <= share or not keep.any():
+        return None
+    return keep
+
+
+def estimate_operating_point(Y, U, bandwidth=0.5, n_iter=3, keep=None):
     """Estimate from data the operating point of the textbook design (decision D9 of the README).
 
     The rule is that of the model-based linearisation design, applied to
@@ -103,6 +150,8 @@ def estimate_operating_point(Y, U, bandwidth=0.5, n_iter=3):
         Kernel width, in standard deviations of the data.
     n_iter : int
         Refits around the current estimate.
+    keep : numpy.ndarray of bool, shape (N, T-1), optional
+        Transitions to fit (:func:`off_bound_transitions`); all by default.
 
     Returns
     -------
@@ -117,7 +166,7 @@ def estimate_operating_point(Y, U, bandwidth=0.5, n_iter=3):
     """
     D, J = Y.shape[-1], U.shape[-1]
     u_lo, u_hi = U.reshape(-1, J).min(0), U.reshape(-1, J).max(0)
-    A, B, c, std = _affine_fit(Y, U, _kernel_weights(Y, np.zeros(D), bandwidth))
+    A, B, c, std = _affine_fit(Y, U, _kernel_weights(Y, np.zeros(D), bandwidth, keep))
     u_e, *_ = np.linalg.lstsq(B, -c, rcond=None)
     offset = B @ u_e + c
     if np.all(np.abs(offset) <= std) and np.all((u_e >= u_lo) & (u_e <= u_hi)):
@@ -128,24 +177,25 @@ def estimate_operating_point(Y, U, bandwidth=0.5, n_iter=3):
             y_e = np.linalg.solve(np.eye(D) - A, c)
         except np.linalg.LinAlgError:
             break
-        A, B, c, std = _affine_fit(Y, U, _kernel_weights(Y, y_e, bandwidth))
+        A, B, c, std = _affine_fit(Y, U, _kernel_weights(Y, y_e, bandwidth, keep))
     return OperatingPointEstimate(y_e, np.zeros(J), "natural")
 
 
-def fit_local_linear_model(Y, U, point, bandwidth=0.5):
+def fit_local_linear_model(Y, U, point, bandwidth=0.5, keep=None):
     """Linear model in deviations from an operating point, by kernel-weighted least squares.
 
     ``y[t+1] - y_e = A (y[t] - y_e) + B (u[t] - u_e) + r``, with the samples
     weighted by a Gaussian kernel around ``y_e`` (`bandwidth` in standard
     deviations of the data); the affine rest ``r`` absorbs the offset of an
-    inexact operating point.
+    inexact operating point. `keep` (``(N, T-1)`` bool, optional) selects
+    the transitions to fit.
 
     Returns
     -------
     A : numpy.ndarray, shape (D, D)
     B : numpy.ndarray, shape (D, J)
     """
-    A, B, _, _ = _affine_fit(Y, U, _kernel_weights(Y, point.y, bandwidth))
+    A, B, _, _ = _affine_fit(Y, U, _kernel_weights(Y, point.y, bandwidth, keep))
     return A, B
 
 
@@ -263,7 +313,7 @@ def measurement_subspace(Y, tol=RANK_TOL):
     return Vt[:r] / scale
 
 
-def linear_candidates(Y, U, poles, seed, options):
+def linear_candidates(Y, U, poles, seed, options, keep=None):
     """The data-driven linear starting points of one job, as ``name -> (psi_layers, A, B)``.
 
     ``"sl"`` from the global least-squares model, ``"local(h)"`` from the
@@ -286,6 +336,13 @@ def linear_candidates(Y, U, poles, seed, options):
     instead, and their laws ``u = u_e - k_z (P y - z_e)`` are named
     ``"sl[pc2]"``, ``"local(0.5)[pc2]"`` and so on (unless `extra_poles` is
     given, which fixes the model's dimension at ``D``).
+
+    `keep` (``(N, T-1)`` bool, :func:`off_bound_transitions`) restricts the
+    local models to those transitions: an unstable plant under random
+    controls spends most of its data clipped at its state bounds, and those
+    transitions, of zero motion, outweigh the few near the operating point
+    in the kernel-weighted fits (the global least-squares model, the SL
+    baseline's, keeps every transition).
 
     Parameters
     ----------
@@ -311,8 +368,8 @@ def linear_candidates(Y, U, poles, seed, options):
     A, B = fit_linear_model(Z, U)
     models["sl" + tag] = (A, B, np.zeros(n), np.zeros(J))
     for h in options.init_bandwidths:
-        point = estimate_operating_point(Z, U, bandwidth=h)
-        A, B = fit_local_linear_model(Z, U, point, bandwidth=h)
+        point = estimate_operating_point(Z, U, bandwidth=h, keep=keep)
+        A, B = fit_local_linear_model(Z, U, point, bandwidth=h, keep=keep)
         models[f"local({h:g}){tag}"] = (A, B, point.y, point.u)
     out = {}
     for name, (A, B, y_e, u_e) in models.items():

@@ -19,7 +19,7 @@ import torch
 from .controller import PolePlacementController, model_from_policy
 from .engine import evaluate_policies, run_rngs, train_policy_gradient
 from .identification import identification_data, identify_sn
-from .initialisation import _stack, linear_candidates, select_initialisation
+from .initialisation import _stack, linear_candidates, off_bound_transitions, select_initialisation
 from .policies import KoopmanPolicy
 from .registry import MethodSpec, register_method
 
@@ -129,7 +129,10 @@ def initial_policy(plant, jobs, options, cache, extra=None):
     candidates = []
     for j, (target, seed) in enumerate(jobs):
         Y, U = data[seed]
-        cands = linear_candidates(Y, U, target, seed, options)
+        # State bounds locate clipped samples only where the measurement is the state.
+        keep = (off_bound_transitions(Y, plant.state_bounds, plant.noise_std)
+                if plant.output is plant.states else None)
+        cands = linear_candidates(Y, U, target, seed, options, keep=keep)
         if options.init == "sl":
             cands = {k: v for k, v in cands.items() if k.split("[")[0] == "sl" and " x" not in k}
         elif options.init == "local":

@@ -322,3 +322,44 @@ def test_redundant_measurements_give_linear_starts_in_their_excited_coordinates(
         warnings.simplefilter("ignore")
         c = design_pole_placement(plant, POLES, seed=0, init="sl", **TINY)
     assert c.info["init"] == "sl[pc2]"
+
+
+def test_bound_clipped_transitions_are_left_out_of_the_local_fits():
+    """An inverted pendulum under random controls spends most of its data clipped at its state
+    bounds; leaving those transitions out of the kernel-weighted fits gives local starts that
+    place the poles far better. Data of the paper's plants never reach the share (None)."""
+    from koopman_place.engine import evaluate_policies
+    from koopman_place.initialisation import BOUND_SHARE, off_bound_transitions
+    import casadi as ca
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+    plant = systems.ControlSystem(states=x, inputs=u,
+                                  rhs=ca.vertcat(x[1], 9.81 * ca.sin(x[0]) - 0.2 * x[1] + 5 * u),
+                                  state_bounds=(-3, 3), input_bounds=(-3, 3),
+                                  initial_state=(-0.5, 0.5), name="inverted pendulum")
+    # Hand case: a sample at a bound drops both transitions it belongs to.
+    Y = np.zeros((1, 5, 2))
+    Y[0, 2, 1] = 3.0
+    np.testing.assert_array_equal(off_bound_transitions(Y, plant.state_bounds, 0.01, share=0.0),
+                                  [[True, False, False, True]])
+    assert off_bound_transitions(Y, plant.state_bounds, 0.01, share=0.5) is None
+    Y, U = plant.random_control_data(100, 200, seed=0)
+    keep = off_bound_transitions(Y, plant.state_bounds, plant.noise_std)
+    assert keep.shape == (100, 199) and 1 - keep.mean() > 0.5
+    poles = np.array([0.92 * np.exp(0.2j), 0.92 * np.exp(-0.2j)])
+    opts = DesignOptions(init_gain_scales=(1.0,))
+
+    def best(cands):
+        return min(float(evaluate_policies(plant, KoopmanPolicy(*c, poles[None], max_cond=1e8),
+                                           poles, n_runs=20, seed=5).mean())
+                   for c in cands.values())
+
+    with_all = linear_candidates(Y, U, poles, 0, opts)
+    off_bounds = linear_candidates(Y, U, poles, 0, opts, keep=keep)
+    np.testing.assert_array_equal(off_bounds["sl"][1], with_all["sl"][1])   # SL keeps all data
+    assert best(off_bounds) < 0.5 * best(with_all)
+    for make in (systems.vanderpol, systems.duffing, systems.rossler):
+        p = make()
+        Yp, _ = p.random_control_data(30, 200, seed=0)
+        assert off_bound_transitions(Yp, p.state_bounds, p.noise_std) is None
+        k = off_bound_transitions(Yp, p.state_bounds, p.noise_std, share=0.0)
+        assert k is None or 1 - k.mean() < BOUND_SHARE / 2
