@@ -250,7 +250,8 @@ class LinearizationMixin:
         Raises
         ------
         ValueError
-            If a point has the wrong shape or `dt` is not positive.
+            If a point has the wrong shape, `dt` is not positive, or the
+            Jacobians are not finite there.
 
         Examples
         --------
@@ -268,6 +269,10 @@ class LinearizationMixin:
             raise ValueError(f"dt must be positive and finite, got {dt!r}")
         A_c, B_c = (np.asarray(m, dtype=float).reshape(self.n_states, -1)
                     for m in self._jacobian_functions()(x_e, u_e))
+        if not (np.isfinite(A_c).all() and np.isfinite(B_c).all()):
+            raise ValueError(f"the Jacobians of {self.name!r} at x_e = {x_e.tolist()}, u_e = "
+                             f"{u_e.tolist()} are not finite (f is not differentiable there, "
+                             f"e.g. a square root at 0): choose another operating point")
         n, J = self.n_states, self.n_inputs
         M = np.zeros((n + J, n + J))
         M[:n, :n], M[:n, n:] = A_c, B_c

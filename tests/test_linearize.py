@@ -230,3 +230,19 @@ def test_complete_pole_set():
         complete_pole_set([0.5], 3, extra_poles=[0.1])
     with pytest.raises(ValueError, match="at most 1"):
         complete_pole_set([0.5, 0.4], 1)
+
+
+def test_non_differentiable_operating_point_is_refused_clearly():
+    """Two tanks in series (outflow ~ sqrt(level)): the origin holds with zero inflow, but the
+    square root has no derivative there; a level the user gives linearises and places."""
+    h, q = ca.SX.sym("h", 2), ca.SX.sym("q", 1)
+    out1, out2 = 0.5 * ca.sqrt(ca.fmax(h[0], 0)), 0.4 * ca.sqrt(ca.fmax(h[1], 0))
+    plant = systems.ControlSystem(states=h, inputs=q, rhs=ca.vertcat(q - out1, out1 - out2),
+                                  state_bounds=([0, 0], [np.inf, np.inf]), input_bounds=(0, 2),
+                                  initial_state=([0.5, 0.5], [1.5, 1.5]), name="tanks")
+    with pytest.raises(ValueError, match="Jacobians of 'tanks' .* are not finite"):
+        linearization_design(plant, [0.95, 0.9])
+    # Inflow 0.5 holds h1 = 1 and h2 = (0.5 / 0.4)^2.
+    d = linearization_design(plant, [0.95, 0.9], operating_point=([1.0, 1.5625], [0.5]))
+    np.testing.assert_allclose(np.sort(np.linalg.eigvals(d.A - d.B @ d.K).real), [0.9, 0.95],
+                               atol=1e-10)
