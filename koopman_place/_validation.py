@@ -7,6 +7,7 @@ import warnings
 import numpy as np
 
 __all__ = ["check_poles", "check_pole_batch", "poly_from_poles", "complete_pole_set",
+           "check_hankel_rank",
            "as_float_array", "as_positive_int", "as_seed", "check_factor", "warn_unstable",
            "POLE_RTOL"]
 
@@ -199,6 +200,18 @@ def complete_pole_set(poles, n, extra_poles=None, label="the design"):
         raise ValueError(f"{label} needs {n} poles for its {n}-dimensional model: got "
                          f"{K} target poles and {len(extra)} extra_poles")
     return check_poles(full, n=n, name="poles + extra_poles")
+
+
+def check_hankel_rank(K, D, delay, T):
+    """Raise unless runs of ``T`` samples of ``D`` outputs give a rank-``K`` Hankel DMD at `delay`.
+
+    Every method scores its runs by Hankel DMD of rank ``K`` (the reward, the
+    validation and the evaluation), which needs ``K <= min(D * delay, T - delay)``.
+    """
+    if K > min(D * delay, T - delay):
+        raise ValueError(f"{K} poles need a Hankel matrix of rank K: min(D * delay, T - delay) = "
+                         f"min({D} * {delay}, {T} - {delay}) = {min(D * delay, T - delay)} is "
+                         f"less; raise T or delay, or place fewer poles")
 
 
 def as_float_array(x, name, ndim=None, min_ndim=None):

@@ -16,7 +16,7 @@ the method registry (:mod:`koopman_place.registry`):
 
 import numpy as np
 
-from ._validation import as_seed, check_poles, warn_unstable
+from ._validation import as_seed, check_hankel_rank, check_poles, warn_unstable
 from .acker import ControllabilityError
 from .options import DesignOptions
 from .registry import available_methods, get_method
@@ -103,14 +103,8 @@ def design_many(system, jobs, method="koopman", *, sn_fits=None, **options):
         raise ValueError("all jobs of one batch need the same number of poles")
     if opts.T <= opts.delay:
         raise ValueError(f"T ({opts.T}) must exceed delay ({opts.delay})")
-    # Every method scores its runs by Hankel DMD of rank K (evaluation, validation, reward):
-    # refuse here, before identification data and fits, rather than at the first validation.
-    D = system.n_outputs
-    if K > min(D * opts.delay, opts.T - opts.delay):
-        raise ValueError(f"{K} poles need a Hankel matrix of rank K: min(D * delay, T - delay) = "
-                         f"min({D} * {opts.delay}, {opts.T} - {opts.delay}) = "
-                         f"{min(D * opts.delay, opts.T - opts.delay)} is less; raise T or delay, "
-                         f"or place fewer poles")
+    # Refused here, before identification data and fits, not at the first validation.
+    check_hankel_rank(K, system.n_outputs, opts.delay, opts.T)
     cache = {"sn_fits": {} if sn_fits is None else sn_fits}
     return spec.design(system, jobs, opts, cache=cache)
 

@@ -38,7 +38,7 @@ def hankel_dmd_eigvals(Y, delay=5, rank=2, *, kernel="compiled"):
     kernel : {"compiled", "torch"}, optional
         ``"compiled"`` (default) computes each run's ``Ahat`` in generated C
         (the training reward's kernel, decision D25 of the README), which is
-        three times faster on small batches and falls back to the torch path
+        about twice as fast on small batches and falls back to the torch path
         without a C compiler or for ``D * delay > 32``; ``"torch"`` is the
         torch path, the reference of every reported error. The two agree to
         rounding, not to the last bit: 1e-12 on the tests for eigenvalues of

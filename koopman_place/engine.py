@@ -24,7 +24,7 @@ import warnings
 import numpy as np
 import torch
 
-from ._validation import check_factor, check_pole_batch
+from ._validation import check_factor, check_hankel_rank, check_pole_batch
 from .dmd import (
     DMD_KERNELS,
     MATCHINGS,
@@ -546,10 +546,7 @@ class _TrainState:
         self.plant, self.policy, self.config, self.P = plant, policy, config, P
         T = config.T
         K, D = targets.shape[-1], plant.n_outputs
-        if K > min(D * config.delay, T - config.delay):
-            raise ValueError(f"{K} target poles exceed min(D * delay, T - delay) = "
-                             f"min({D * config.delay}, {T - config.delay}), the rank of the "
-                             f"Hankel matrix")
+        check_hankel_rank(K, D, config.delay, T)
         self.targets = torch.from_numpy(np.ascontiguousarray(targets))
         self.sigma = config.resolved_sigma(plant)
         self.sigma_t = torch.as_tensor(self.sigma, dtype=torch.float64)

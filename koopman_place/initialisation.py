@@ -84,19 +84,16 @@ def _kernel_weights(Y, center, bandwidth, keep=None):
     """
     D = Y.shape[-1]
     y0 = Y[..., :-1, :].reshape(-1, D)
-    if keep is None:
-        scale = y0.std(axis=0) + 1e-12
-        d2 = (((y0 - center) / scale) ** 2).sum(1)
-        return np.exp(-0.5 * d2 / bandwidth ** 2)
-    keep = keep.reshape(-1)
-    scale = y0[keep].std(axis=0) + 1e-12
+    keep = None if keep is None else keep.reshape(-1)
+    scale = (y0 if keep is None else y0[keep]).std(axis=0) + 1e-12
     d2 = (((y0 - center) / scale) ** 2).sum(1)
-    return np.exp(-0.5 * d2 / bandwidth ** 2) * keep
+    w = np.exp(-0.5 * d2 / bandwidth ** 2)
+    return w if keep is None else w * keep
 
 
 # Identification data of a plant that spends more than this share of its transitions at its
 # state bounds (an unstable plant under random controls) has its bound-clipped transitions left
-# out of the local fits (decision D12 of the README). The paper's plants: 1.3% at most.
+# out of the local fits (decision D12 of the README). The paper's plants: 1.9% at most.
 BOUND_SHARE = 0.05
 
 

@@ -126,13 +126,13 @@ def initial_policy(plant, jobs, options, cache, extra=None):
         return policy, [{"chosen": "sn", "ranking": ["sn"], "validation": {}} for _ in jobs], []
     data = identification_data_for(plant, sorted({s for _, s in jobs}), options, cache)
     sn_policy = koopman_policy_from_fits(jobs, sn_fits, options) if sn_fits else None
+    # State bounds locate clipped samples only where the measurement is the state.
+    keep = {s: (off_bound_transitions(data[s][0], plant.state_bounds, plant.noise_std)
+                if plant.output is plant.states else None) for s in {s for _, s in jobs}}
     candidates = []
     for j, (target, seed) in enumerate(jobs):
         Y, U = data[seed]
-        # State bounds locate clipped samples only where the measurement is the state.
-        keep = (off_bound_transitions(Y, plant.state_bounds, plant.noise_std)
-                if plant.output is plant.states else None)
-        cands = linear_candidates(Y, U, target, seed, options, keep=keep)
+        cands = linear_candidates(Y, U, target, seed, options, keep=keep[seed])
         if options.init == "sl":
             cands = {k: v for k, v in cands.items() if k.split("[")[0] == "sl" and " x" not in k}
         elif options.init == "local":

@@ -2,6 +2,7 @@
 
 import warnings
 
+import casadi as ca
 import control
 import numpy as np
 import pytest
@@ -244,14 +245,19 @@ def test_sn_restarts_one_is_the_single_fit_and_is_checked():
         DesignOptions(sn_restarts=2.5)
 
 
-def _position_only_oscillator():
-    # Two states, one measurement: two target poles lift y into K = 2 > D = 1.
-    import casadi as ca
+def _oscillator(output, name):
+    """A Duffing-like oscillator measured through ``output(x)`` (a list of expressions)."""
     x = ca.SX.sym("x", 2)
     u = ca.SX.sym("u", 1)
     rhs = ca.vertcat(x[1], -x[0] - 0.5 * x[0] ** 3 - 0.1 * x[1] + u)
-    return systems.ControlSystem(states=x, inputs=u, rhs=rhs, output=[x[0]], state_bounds=(-5, 5),
-                                 input_bounds=(-2, 2), initial_state=(-1, 1), name="position-only")
+    return systems.ControlSystem(states=x, inputs=u, rhs=rhs, output=output(x),
+                                 state_bounds=(-5, 5), input_bounds=(-2, 2),
+                                 initial_state=(-1, 1), name=name)
+
+
+def _position_only_oscillator():
+    # Two states, one measurement: two target poles lift y into K = 2 > D = 1.
+    return _oscillator(lambda x: [x[0]], "position-only")
 
 
 def test_more_poles_than_measurements_start_from_the_sn_fit():
@@ -276,13 +282,7 @@ def test_more_poles_than_measurements_start_from_the_sn_fit():
 
 def _summed_sensor_oscillator():
     # y = (x1, x2, x1 + x2): three measurements of two states.
-    import casadi as ca
-    x = ca.SX.sym("x", 2)
-    u = ca.SX.sym("u", 1)
-    rhs = ca.vertcat(x[1], -x[0] - 0.5 * x[0] ** 3 - 0.1 * x[1] + u)
-    return systems.ControlSystem(states=x, inputs=u, rhs=rhs, output=[x[0], x[1], x[0] + x[1]],
-                                 state_bounds=(-5, 5), input_bounds=(-2, 2),
-                                 initial_state=(-1, 1), name="summed-sensor")
+    return _oscillator(lambda x: [x[0], x[1], x[0] + x[1]], "summed-sensor")
 
 
 def test_redundant_measurements_give_linear_starts_in_their_excited_coordinates():
@@ -302,7 +302,6 @@ def test_redundant_measurements_give_linear_starts_in_their_excited_coordinates(
     opts = DesignOptions(init_gain_scales=(1.0,))
     cands = linear_candidates(Y, U, POLES, 0, opts)
     assert set(cands) == {"sl[pc2]", "local(0.25)[pc2]", "local(0.5)[pc2]", "local(1)[pc2]"}
-    from koopman_place.identification import fit_linear_model
     A, B = fit_linear_model(Y @ P.T, U)
     k_z = np.real(np.asarray(control.acker(A, B, POLES))).reshape(1, -1)
     y = np.random.default_rng(1).uniform(-2, 2, (7, 3))
@@ -330,7 +329,6 @@ def test_bound_clipped_transitions_are_left_out_of_the_local_fits():
     place the poles far better. Data of the paper's plants never reach the share (None)."""
     from koopman_place.engine import evaluate_policies
     from koopman_place.initialisation import BOUND_SHARE, off_bound_transitions
-    import casadi as ca
     x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
     plant = systems.ControlSystem(states=x, inputs=u,
                                   rhs=ca.vertcat(x[1], 9.81 * ca.sin(x[0]) - 0.2 * x[1] + 5 * u),
